@@ -44,6 +44,8 @@ pub struct RawPrediction {
     pub road_map: Vec<f32>,
     /// `[cond_dim]`.
     pub cond: Vec<f32>,
+    /// `[M]` mode logits of the MTP baseline.
+    pub mode_logits: Option<Vec<f32>>,
     pub times: StageTimes,
     /// Compute dispatches per prediction (GPU only).
     pub dispatches: Option<usize>,

@@ -87,6 +87,60 @@ pub struct TrajNorm {
     pub max: [f32; 2],
 }
 
+/// Which BEV channels the network sees: the paper's input-modality ablation (L: LiDAR intensity,
+/// height and density; M: the map route; H: the ego's history). The others are zero, in
+/// training as in inference; the model builder zeroes their stem weights, which is the same map.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Modalities {
+    #[default]
+    LMH,
+    LM,
+    L,
+}
+
+impl Modalities {
+    /// The BEV channels (SPEC §2 order) this set keeps.
+    pub fn channels(self) -> &'static [usize] {
+        match self {
+            Modalities::LMH => &[0, 1, 2, 3, 4],
+            Modalities::LM => &[0, 1, 2, 3],
+            Modalities::L => &[0, 1, 2],
+        }
+    }
+
+    pub fn is_all(&self) -> bool {
+        *self == Modalities::LMH
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Modalities::LMH => "LMH",
+            Modalities::LM => "LM",
+            Modalities::L => "L",
+        }
+    }
+}
+
+impl std::str::FromStr for Modalities {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "LMH" => Ok(Modalities::LMH),
+            "LM" => Ok(Modalities::LM),
+            "L" => Ok(Modalities::L),
+            other => Err(format!("expected LMH, LM or L, got `{other}`")),
+        }
+    }
+}
+
+/// The MTP baseline (Cui et al., ICRA 2019) in place of the denoiser: on the same encoder,
+/// `h = mish(W₁ c + b₁)`, M trajectories `[M, 2, T]` (normalised deltas) and M mode logits from `h`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MtpConfig {
+    pub modes: usize,
+    pub hidden: usize,
+}
+
 /// Every dimension of the network. Two presets share the topology: [`ModelConfig::paper`], [`ModelConfig::compact`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
@@ -99,6 +153,13 @@ pub struct ModelConfig {
     pub waypoints: usize,
     pub schedule: ScheduleConfig,
     pub traj_norm: TrajNorm,
+    /// Input channels the network was trained on (default: all).
+    #[serde(default, skip_serializing_if = "Modalities::is_all")]
+    pub modalities: Modalities,
+    /// When set, the network is the MTP baseline: the encoder plus an MTP head; `unet` and
+    /// `schedule` are not used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mtp: Option<MtpConfig>,
 }
 
 /// Spatial size after a stride-2, pad-1, kernel-3 (or 1x1 stride-2) convolution: rounds up.
@@ -139,6 +200,8 @@ impl ModelConfig {
             waypoints: 8,
             schedule: ScheduleConfig { num_train_timesteps: 100, beta_schedule: "squaredcos_cap_v2".into(), clip_sample_range: 1.0 },
             traj_norm: TrajNorm { min: [-2.6, -3.1], max: [2.0, 3.1] },
+            modalities: Modalities::LMH,
+            mtp: None,
         }
     }
 
@@ -274,6 +337,11 @@ impl ModelConfig {
         for d in 0..2 {
             if self.traj_norm.max[d].is_nan() || self.traj_norm.min[d].is_nan() || self.traj_norm.max[d] <= self.traj_norm.min[d] {
                 return bad("traj_norm", "max > min in both dimensions");
+            }
+        }
+        if let Some(m) = &self.mtp {
+            if m.modes == 0 || m.hidden == 0 {
+                return bad("mtp", "modes >= 1 and hidden >= 1");
             }
         }
         Ok(())

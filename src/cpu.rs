@@ -68,11 +68,11 @@ impl CpuBackend {
             }
             Op::Conv1d(c) => {
                 let mut y = std::mem::take(&mut self.bufs[c.output]);
-                let film = match (c.film, ctx.step) {
-                    (Some(_), Some(step)) => Some(conv1d::Film {
-                        t_row: &p(plan.film.table_t)[step.t as usize * plan.film.width..][..plan.film.width],
-                        cond: &self.bufs[plan.film.cond],
-                        width: plan.film.width,
+                let film = match (c.film, ctx.step, &plan.film) {
+                    (Some(_), Some(step), Some(f)) => Some(conv1d::Film {
+                        t_row: &p(f.table_t)[step.t as usize * f.width..][..f.width],
+                        cond: &self.bufs[f.cond],
+                        width: f.width,
                         samples_per_scene: ctx.samples_per_scene,
                     }),
                     _ => None,
@@ -150,8 +150,8 @@ impl Backend for CpuBackend {
         for (j, coefs) in req.coefs.iter().enumerate() {
             let ctx = Ctx { step: Some(coefs), ..ctx };
             for op in &plan.step {
-                if j == 0 && matches!(op, Op::DdpmStep(_)) {
-                    first_eps = self.bufs[plan.eps][..rows * 2 * t].to_vec();
+                if let (0, Op::DdpmStep(d)) = (j, op) {
+                    first_eps = self.bufs[d.eps][..rows * 2 * t].to_vec();
                 }
                 self.run(plan, op, &ctx);
             }
@@ -166,6 +166,7 @@ impl Backend for CpuBackend {
             first_eps,
             road_map: self.bufs[plan.road_map].clone(),
             cond: self.bufs[plan.cond].clone(),
+            mode_logits: plan.mtp.as_ref().map(|m| self.bufs[m.logits][..m.modes].to_vec()),
             times: StageTimes { encoder_s, denoise_s: total_s - encoder_s, total_s, gpu: None },
             dispatches: None,
         })

@@ -107,6 +107,9 @@ pub struct AblationRow {
 /// TopoDiffuser at each `(steps, samples)` of `grid`, pooled over `opts.sequences`.
 pub fn ablate(predictor: &mut Predictor, data: &DatasetReader, opts: &EvalOptions, grid: &[(usize, usize)]) -> Result<Vec<AblationRow>> {
     check_grid(predictor, data)?;
+    if predictor.is_mtp() && !grid.is_empty() {
+        return Err(Error::arg("ablate", "the steps and samples ablations are for the diffusion model, not the MTP baseline"));
+    }
     let all: Vec<(String, Vec<SampleRecord>)> =
         opts.sequences.iter().map(|s| Ok((s.clone(), scenes(data, s, opts.max_scenes)?))).collect::<Result<_>>()?;
     let n: usize = all.iter().map(|(_, r)| r.len()).sum();
@@ -124,7 +127,7 @@ pub fn ablate(predictor: &mut Predictor, data: &DatasetReader, opts: &EvalOption
                 bar.inc(1);
             }
         }
-        let row = acc.row("TopoDiffuser", "pooled", samples, median(times))?;
+        let row = acc.row(&method_label(predictor), "pooled", samples, median(times))?;
         rows.push(AblationRow { steps, samples, paper: row.paper, upstream: row.upstream, time_s: row.time_s });
     }
     bar.finish_and_clear();
@@ -147,14 +150,37 @@ pub fn ablation_markdown(title: &str, rows: &[AblationRow]) -> String {
     out
 }
 
-/// Evaluates `predictor` and the baselines on the test sequences of `data`.
-pub fn evaluate(predictor: &mut Predictor, data: &DatasetReader, opts: &EvalOptions) -> Result<Vec<Row>> {
+/// The table's name for a learned method: TopoDiffuser or the MTP baseline, with its input
+/// modalities when they are not all three, and a warning for untrained weights.
+pub fn method_label(p: &Predictor) -> String {
+    let mut label = match &p.config.mtp {
+        Some(m) => format!("MTP ({} modes)", m.modes),
+        None => "TopoDiffuser".to_string(),
+    };
+    if !p.config.modalities.is_all() {
+        label += &format!(" [{}]", p.config.modalities.as_str());
+    }
+    if !p.trained {
+        label += " (UNTRAINED)";
+    }
+    label
+}
+
+/// Evaluates `predictor`, the MTP baseline when given, and the geometric baselines on the test
+/// sequences of `data`, scene by scene on the same scenes.
+pub fn evaluate(predictor: &mut Predictor, mut mtp: Option<&mut Predictor>, data: &DatasetReader, opts: &EvalOptions) -> Result<Vec<Row>> {
     check_grid(predictor, data)?;
+    if let Some(m) = mtp.as_deref() {
+        check_grid(m, data)?;
+        if !m.is_mtp() {
+            return Err(Error::arg("mtp", "the --mtp weights are not an MTP baseline (train it with train/train.py --head mtp)"));
+        }
+    }
     let mut rows = Vec::new();
     for seq in &opts.sequences {
         let records = scenes(data, seq, opts.max_scenes)?;
-        let (mut model, mut cv, mut route) = (Acc::new(), Acc::new(), Acc::new());
-        let mut times = Vec::new();
+        let (mut model, mut cv, mut route, mut mtp_acc) = (Acc::new(), Acc::new(), Acc::new(), Acc::new());
+        let (mut times, mut mtp_times) = (Vec::new(), Vec::new());
         let bar = dataset::progress_bar(opts.progress, records.len() as u64, seq);
         for (i, r) in records.iter().enumerate() {
             let bev = data.bev(seq, r.frame)?;
@@ -162,13 +188,20 @@ pub fn evaluate(predictor: &mut Predictor, data: &DatasetReader, opts: &EvalOpti
             let out = predictor.predict(&bev, &PredictOptions { samples: opts.samples, steps: opts.steps, noise })?;
             times.push(out.times.total_s);
             model.add(&out.trajectories, &r.future)?;
+            if let Some(m) = mtp.as_deref_mut() {
+                let out = m.predict(&bev, &PredictOptions { samples: opts.samples, steps: opts.steps, noise: Noise::Seeded(0) })?;
+                mtp_times.push(out.times.total_s);
+                mtp_acc.add(&out.trajectories, &r.future)?;
+            }
             cv.add(&[baselines::constant_velocity(&r.history, r.future.len())], &r.future)?;
             route.add(&[baselines::follow_route(&r.route, &r.future)], &r.future)?;
             bar.inc(1);
         }
         bar.finish_and_clear();
-        let label = if predictor.trained { "TopoDiffuser" } else { "TopoDiffuser (UNTRAINED)" };
-        rows.push(model.row(label, seq, opts.samples, median(times))?);
+        rows.push(model.row(&method_label(predictor), seq, opts.samples, median(times))?);
+        if let Some(m) = mtp.as_deref() {
+            rows.push(mtp_acc.row(&method_label(m), seq, opts.samples, median(mtp_times))?);
+        }
         rows.push(cv.row("constant velocity", seq, 1, None)?);
         rows.push(route.row("follow the route", seq, 1, None)?);
     }

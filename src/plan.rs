@@ -191,6 +191,14 @@ pub struct FilmTables {
     pub width: usize,
 }
 
+/// The MTP baseline's outputs: its head writes M rows of the sample buffer and M mode logits.
+#[derive(Clone, Debug)]
+pub struct MtpOutputs {
+    pub modes: usize,
+    /// `[M]` mode logits.
+    pub logits: BufId,
+}
+
 /// The compiled network.
 #[derive(Clone, Debug)]
 pub struct Plan {
@@ -198,11 +206,16 @@ pub struct Plan {
     pub params: Vec<Param>,
     /// Runs once per scene: BEV → road map → c → FiLM condition terms.
     pub encoder: Vec<Op>,
-    /// Runs once per denoising step: ε̂ = U-Net(x_t, t, c), then the DDPM update.
+    /// Runs once per denoising step: ε̂ = U-Net(x_t, t, c), then the DDPM update (empty for MTP).
     pub step: Vec<Op>,
-    /// Runs once at the end: decoding.
+    /// Runs once at the end: decoding (after the MTP head, for the MTP baseline).
     pub finish: Vec<Op>,
-    pub film: FilmTables,
+    /// The denoiser's FiLM tables (`None` for the MTP baseline).
+    pub film: Option<FilmTables>,
+    /// Training timesteps of the schedule (the largest step count a request may ask for).
+    pub num_train_timesteps: usize,
+    /// Set when the network is the MTP baseline rather than the diffusion denoiser.
+    pub mtp: Option<MtpOutputs>,
     /// The BEV input buffer `[5, H0, W0]`.
     pub bev: BufId,
     /// The road map `[1, H1, W1]` (sigmoid output).
@@ -211,8 +224,8 @@ pub struct Plan {
     pub cond: BufId,
     /// The sample `[R, 2, T]` (normalised deltas, channels-first).
     pub sample: BufId,
-    /// The denoiser output ε̂ `[R, 2, T]`.
-    pub eps: BufId,
+    /// The denoiser output ε̂ `[R, 2, T]` (`None` for the MTP baseline).
+    pub eps: Option<BufId>,
     /// The decoded trajectories `[R, T, 2]` in metres.
     pub trajectories: BufId,
     pub waypoints: usize,

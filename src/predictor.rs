@@ -60,6 +60,9 @@ pub struct Prediction {
     pub road_map: Vec<f32>,
     /// The condition vector.
     pub cond: Vec<f32>,
+    /// The MTP baseline's mode probabilities (softmax of its logits), one per trajectory; the
+    /// trajectories are then its K most probable modes, most probable first.
+    pub mode_probs: Option<Vec<f64>>,
     pub times: StageTimes,
     pub backend: String,
     pub dispatches: Option<usize>,
@@ -109,6 +112,8 @@ impl Predictor {
         }
         let plan = model::build(&config, source)?;
         let schedule = Schedule::new(&config.schedule);
+        // The MTP head always fills its M rows; requests then keep the K most probable.
+        let max_samples = plan.mtp.as_ref().map_or(max_samples, |m| m.modes);
         let backend: Box<dyn Backend> = match backend {
             BackendChoice::Cpu => Box::new(CpuBackend::new(&plan, max_samples)),
             BackendChoice::Gpu => Box::new(crate::gpu::GpuBackend::new(&plan, max_samples)?),
@@ -140,6 +145,9 @@ impl Predictor {
         if opts.samples == 0 {
             return Err(Error::arg("samples", "K must be at least 1"));
         }
+        if let Some(m) = &self.plan.mtp {
+            return self.predict_mtp(bev, opts.samples, m.modes);
+        }
         let coefs = self.schedule.coefs(opts.steps)?;
         opts.noise.check(opts.samples, opts.steps)?;
         let req = Request { samples: opts.samples, coefs, noise: opts.noise.clone() };
@@ -152,9 +160,48 @@ impl Predictor {
             first_eps: to_rows_last(&raw.first_eps, opts.samples, t),
             road_map: raw.road_map,
             cond: raw.cond,
+            mode_probs: None,
             times: raw.times,
             backend: self.backend.name(),
             dispatches: raw.dispatches,
         })
+    }
+
+    /// The MTP baseline: one pass, no sampling (steps and noise do not apply); the `samples`
+    /// most probable of its `modes` trajectories, most probable first.
+    fn predict_mtp(&mut self, bev: &[f32], samples: usize, modes: usize) -> Result<Prediction> {
+        if samples > modes {
+            return Err(Error::arg("samples", format!("the MTP baseline predicts {modes} modes, asked for K = {samples}")));
+        }
+        let req = Request { samples: modes, coefs: Vec::new(), noise: Noise::Seeded(0) };
+        let raw = self.backend.predict(&self.plan, bev, &req)?;
+        let logits = raw.mode_logits.as_deref().ok_or_else(|| Error::Gpu("the executor returned no mode logits".into()))?;
+        let top = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
+        let e: Vec<f64> = logits.iter().map(|&l| (l as f64 - top).exp()).collect();
+        let sum: f64 = e.iter().sum();
+        let mut order: Vec<usize> = (0..modes).collect();
+        order.sort_by(|&a, &b| e[b].total_cmp(&e[a]));
+        order.truncate(samples);
+        let t = self.config.waypoints;
+        let rows = to_rows_last(&raw.sample, modes, t);
+        Ok(Prediction {
+            trajectories: order
+                .iter()
+                .map(|&m| raw.trajectories[m * t * 2..][..t * 2].chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect())
+                .collect(),
+            sample_norm: order.iter().flat_map(|&m| rows[m * t * 2..][..t * 2].iter().copied()).collect(),
+            first_eps: Vec::new(),
+            road_map: raw.road_map,
+            cond: raw.cond,
+            mode_probs: Some(order.iter().map(|&m| e[m] / sum).collect()),
+            times: raw.times,
+            backend: self.backend.name(),
+            dispatches: raw.dispatches,
+        })
+    }
+
+    /// Whether these weights are the MTP baseline rather than the diffusion model.
+    pub fn is_mtp(&self) -> bool {
+        self.plan.mtp.is_some()
     }
 }

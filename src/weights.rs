@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::config::ModelConfig;
+use crate::config::{Modalities, ModelConfig};
 use crate::error::{Error, Result};
 use crate::rng;
 
@@ -15,6 +15,8 @@ use crate::rng;
 pub const META_CONFIG: &str = "config";
 /// `__metadata__` key saying whether the weights were trained (`"true"`) or randomly initialised.
 pub const META_TRAINED: &str = "trained";
+/// `__metadata__` key naming the input modalities the weights were trained on (`LMH`, `LM`, `L`).
+pub const META_MODALITIES: &str = "modalities";
 /// `__metadata__` key naming the file format.
 pub const META_FORMAT: &str = "format";
 pub const FORMAT_WEIGHTS: &str = "topodiffuser-weights/1";
@@ -125,6 +127,22 @@ impl TensorFile {
     /// The model config: from metadata, or from `preset` for a file that has none (a converted
     /// upstream checkpoint). A file whose config disagrees with an explicit preset is refused.
     pub fn config(&self, preset: Option<&str>) -> Result<ModelConfig> {
+        let mut cfg = self.stored_config(preset)?;
+        // train/train.py also records the input modalities as their own metadata key.
+        if let Some(m) = self.metadata.get(META_MODALITIES) {
+            let m: Modalities = m.parse().map_err(|e| Error::input(&self.path, format!("metadata `{META_MODALITIES}`: {e}")))?;
+            if !cfg.modalities.is_all() && cfg.modalities != m {
+                return Err(Error::input(
+                    &self.path,
+                    format!("metadata `{META_MODALITIES}` is {} but `config.modalities` is {}", m.as_str(), cfg.modalities.as_str()),
+                ));
+            }
+            cfg.modalities = m;
+        }
+        Ok(cfg)
+    }
+
+    fn stored_config(&self, preset: Option<&str>) -> Result<ModelConfig> {
         match (self.metadata.get(META_CONFIG), preset) {
             (Some(json), None) => ModelConfig::from_json(json).map_err(|e| Error::input(&self.path, format!("metadata `config`: {e}"))),
             (Some(json), Some(p)) => {

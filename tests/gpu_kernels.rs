@@ -39,14 +39,8 @@ impl Mini {
     }
     /// `film`: (table_t param, cond buffer, width); a dummy table when `None`.
     fn plan(mut self, encoder: Vec<Op>, step: Vec<Op>, finish: Vec<Op>, film: Option<(ParamId, BufId, usize)>, waypoints: usize) -> Plan {
-        let film = match film {
-            Some((table_t, cond, width)) => FilmTables { table_t, cond, width },
-            None => {
-                let table_t = self.param(vec![1, 1], vec![0.0]);
-                let cond = self.buf(1, Extent::Fixed);
-                FilmTables { table_t, cond, width: 1 }
-            }
-        };
+        let film = film.map(|(table_t, cond, width)| FilmTables { table_t, cond, width });
+        let num_train_timesteps = film.as_ref().map_or(1, |f| self.params[f.table_t].shape[0]);
         Plan {
             buffers: self.buffers,
             params: self.params,
@@ -54,11 +48,13 @@ impl Mini {
             step,
             finish,
             film,
+            num_train_timesteps,
+            mtp: None,
             bev: 0,
             road_map: 0,
             cond: 0,
             sample: 0,
-            eps: 0,
+            eps: None,
             trajectories: 0,
             waypoints,
         }
@@ -443,11 +439,10 @@ fn sampler_plan(t: usize) -> (Plan, BufId, BufId, BufId) {
     let finish = vec![Op::Decode(Decode { sample, output: traj, min: cfg.traj_norm.min, max: cfg.traj_norm.max })];
     let mut plan = m.plan(vec![], step, finish, None, t);
     plan.sample = sample;
-    plan.eps = eps;
+    plan.eps = Some(eps);
     plan.trajectories = traj;
-    // The step capacity is the table's first dimension (the number of training timesteps).
-    let n_train = cfg.schedule.num_train_timesteps;
-    plan.params[plan.film.table_t] = Param { name: "table".into(), shape: vec![n_train, 1], data: vec![0.0; n_train] };
+    // The step capacity is the number of training timesteps.
+    plan.num_train_timesteps = cfg.schedule.num_train_timesteps;
     (plan, sample, eps, traj)
 }
 

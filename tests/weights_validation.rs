@@ -136,3 +136,25 @@ fn batchnorm_is_folded_at_load() {
         assert!((b.data[o] as f64 - (beta[o] as f64 - mean[o] as f64 * s)).abs() < 1e-6);
     }
 }
+
+#[test]
+fn input_modalities_come_from_the_metadata_key_and_are_checked() {
+    use topodiffuser::config::Modalities;
+    use topodiffuser::weights::META_MODALITIES;
+    let cfg = config();
+    let mut f = weights_file(&cfg, true, |_| {});
+    assert_eq!(f.config(None).unwrap().modalities, Modalities::LMH, "absent: all three");
+    f.metadata.insert(META_MODALITIES.into(), "L".into());
+    assert_eq!(f.config(None).unwrap().modalities, Modalities::L);
+    f.metadata.insert(META_MODALITIES.into(), "LMX".into());
+    let msg = f.config(None).unwrap_err().to_string();
+    assert!(msg.contains("edited.safetensors") && msg.contains("`modalities`") && msg.contains("LMH, LM or L"), "{msg}");
+    // The config's own field and the key must agree.
+    let mut lm = cfg.clone();
+    lm.modalities = Modalities::LM;
+    let mut f = weights_file(&lm, true, |_| {});
+    assert_eq!(f.config(None).unwrap().modalities, Modalities::LM);
+    f.metadata.insert(META_MODALITIES.into(), "L".into());
+    let msg = f.config(None).unwrap_err().to_string();
+    assert!(msg.contains("`modalities` is L") && msg.contains("LM"), "{msg}");
+}

@@ -115,6 +115,46 @@ def run_sampler(net, cfg, bev, K, steps, x_T, z, check_formula=True):
     return x0, trace, sched
 
 
+# The MTP baseline on small_a, trained on L + M only: (config, modes, hidden, modalities).
+MTP_FIXTURES = {"mtp_small_a": ("small_a", 4, 24, "LM")}
+
+
+def export_mtp(name: str, out_dir: Path, init_seed: int) -> dict:
+    """MTP head + modality masking: PyTorch sees the masked channels as zeros; the stored `bev` is
+    NOT masked, so the engine has to apply the checkpoint's `modalities` itself."""
+    cfg_name, modes, hidden, modalities = MTP_FIXTURES[name]
+    cfg = copy.deepcopy(CONFIGS[cfg_name])
+    cfg["mtp"] = {"modes": modes, "hidden": hidden}
+    cfg["modalities"] = modalities
+    M.validate_config(cfg)
+    net = M.TopoDiffuser(cfg).eval()
+    init_weights.init_state_dict(net, init_seed)
+    H0, W0 = cfg["bev"]["height"], cfg["bev"]["width"]
+    bev = torch.from_numpy(init_weights.synthetic_bev(init_seed, H0, W0))
+    seen = bev.clone()
+    seen[[c for c in range(5) if c not in M.MODALITIES[modalities]]] = 0
+    with torch.inference_mode():
+        road, c = net.encode(seen)
+        deltas, logits = net.mtp(c)
+        traj = M.decode_traj(cfg, deltas[0])
+        unmasked = net.mtp(net.encode(bev)[1])[0]
+    if torch.equal(unmasked, deltas):
+        raise AssertionError("masking the unused channels changed nothing: the fixture would not test it")
+    out = {"bev": bev, "road_map": road[0], "c": c[0], "mtp_x0_norm": deltas[0], "mtp_logits": logits[0], "traj": traj}
+    tensors = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    for k, v in out.items():
+        if not torch.isfinite(v).all():
+            raise AssertionError(f"{name}: `{k}` is not finite")
+        tensors[k] = v.detach().clone().contiguous()
+    meta = {"format": "topodiffuser-golden/1", "config": M.config_json(cfg), "samples": str(modes), "init_seed": str(init_seed),
+            "weights_inline": "true", "torch_version": torch.__version__, "made_by": "train/export_goldens.py"}
+    from safetensors.torch import save_file
+
+    path = out_dir / f"golden_{name}.safetensors"
+    save_file(tensors, str(path), metadata=meta)
+    return {"bytes": path.stat().st_size, "logits": logits[0].tolist(), "traj_absmax": float(traj.abs().max())}
+
+
 def export(name: str, out_dir: Path, init_seed: int, noise_seed: int, f64_report: bool = False) -> dict:
     cfg_name, K, steps, inline = FIXTURES[name]
     cfg = copy.deepcopy(CONFIGS[cfg_name])
@@ -291,8 +331,11 @@ def main() -> None:
     out_dir = Path(a.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     total = 0
-    for name in a.only or list(FIXTURES):
-        s = export(name, out_dir, a.init_seed, a.noise_seed, a.f64_report)
+    for name in a.only or [*FIXTURES, *MTP_FIXTURES]:
+        if name in MTP_FIXTURES:
+            s = export_mtp(name, out_dir, a.init_seed)
+        else:
+            s = export(name, out_dir, a.init_seed, a.noise_seed, a.f64_report)
         total += s["bytes"]
         print(name, json.dumps(s))
     print(f"total {total} bytes")

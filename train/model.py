@@ -128,6 +128,11 @@ def cond_dim(cfg: dict) -> int:
     return cfg["encoder"]["mlp"][-1] * cfg["encoder"]["conv7_channels"]
 
 
+# BEV channels each input-modality set sees (L: LiDAR intensity/height/density, M: map route,
+# H: history); the others are zero in training and evaluation.
+MODALITIES = {"LMH": [0, 1, 2, 3, 4], "LM": [0, 1, 2, 3], "L": [0, 1, 2]}
+
+
 def validate_config(cfg: dict) -> None:
     """The rules of src/config.rs `ModelConfig::validate`; raises ValueError naming the field."""
 
@@ -193,6 +198,12 @@ def validate_config(cfg: dict) -> None:
     for d in range(2):
         if not cfg["traj_norm"]["max"][d] > cfg["traj_norm"]["min"][d]:
             bad("traj_norm", "max > min in both dimensions")
+    if cfg.get("modalities", "LMH") not in MODALITIES:
+        bad("modalities", "one of " + ", ".join(MODALITIES))
+    if "mtp" in cfg:
+        m = cfg["mtp"]
+        if set(m) != {"modes", "hidden"} or any(not isinstance(m[k], int) or isinstance(m[k], bool) or m[k] < 1 for k in m):
+            bad("mtp", "{\"modes\": M >= 1, \"hidden\": H >= 1}")
 
 
 def deconv_output_padding(frm: tuple[int, int], to: tuple[int, int]) -> tuple[int, int]:
@@ -429,10 +440,32 @@ class WaypointPredictor(nn.Module):
     def __init__(self, cfg: dict, final_groups=None):
         super().__init__()
         u = cfg["unet"]
-        self.noise_pred_net = ConditionalUnet1D(
-            u["input_dim"], cond_dim(cfg), u["step_embed_dim"], u["down_dims"], u["kernel_size"], u["n_groups"], final_groups
-        )
+        if "mtp" not in cfg:  # the MTP baseline keeps the encoder and drops the denoiser
+            self.noise_pred_net = ConditionalUnet1D(
+                u["input_dim"], cond_dim(cfg), u["step_embed_dim"], u["down_dims"], u["kernel_size"], u["n_groups"], final_groups
+            )
         self.feature_encoder = FeatureEncoder(mlp_in(cfg), cfg["encoder"]["mlp"])
+
+
+class MTPHead(nn.Module):
+    """The MTP baseline's head (Cui et al., ICRA 2019): M trajectories and M mode logits from c.
+
+    h = mish(fc(c)); `traj(h)` is laid out [M, 2, T] (normalised deltas, the sampler's layout),
+    `logits(h)` [M]. Trained winner-takes-all (see train/train.py `mtp_losses`).
+    """
+
+    def __init__(self, cfg: dict):
+        super().__init__()
+        m = cfg["mtp"]
+        self.modes, self.waypoints = m["modes"], cfg["waypoints"]
+        self.fc = nn.Linear(cond_dim(cfg), m["hidden"])
+        self.traj = nn.Linear(m["hidden"], self.modes * 2 * self.waypoints)
+        self.logits = nn.Linear(m["hidden"], self.modes)
+
+    def forward(self, c):  # c [B, cond_dim] -> (normalised deltas [B, M, T, 2], logits [B, M])
+        h = F.mish(self.fc(c))
+        traj = self.traj(h).reshape(c.shape[0], self.modes, 2, self.waypoints).transpose(-1, -2)
+        return traj, self.logits(h)
 
 
 class Header(nn.Module):
@@ -553,6 +586,16 @@ class TopoDiffuser(nn.Module):
         self.cfg = copy.deepcopy(cfg)
         self.backbone = Backbone(cfg)
         self.header = Header(cfg, final_groups)
+        if "mtp" in cfg:
+            self.mtp_head = MTPHead(cfg)
+
+    @property
+    def is_mtp(self) -> bool:
+        return "mtp" in self.cfg
+
+    def mtp(self, c):
+        """MTP baseline: c [B, cond_dim] -> (normalised deltas [B, M, T, 2], mode logits [B, M])."""
+        return self.mtp_head(c)
 
     @property
     def unet(self) -> ConditionalUnet1D:

@@ -35,7 +35,7 @@ MEASURE_STEPS = 20  # steps timed (after MEASURE_SKIP warm-up steps) before the 
 MEASURE_SKIP = 3
 PRINT_EVERY_S = 30.0
 LOG_EVERY_STEPS = 10
-MODALITY_CHANNELS = {"LMH": [0, 1, 2, 3, 4], "LM": [0, 1, 2, 3], "L": [0, 1, 2]}
+MODALITY_CHANNELS = M.MODALITIES
 
 
 def log_print(*a):
@@ -126,22 +126,50 @@ def make_batch(split: D.Split, idx, cfg: dict, channels: list[int], rng: np.rand
     return x, torch.from_numpy(np.ascontiguousarray(tgt)).float()[:, None], torch.from_numpy(fut)
 
 
-def forward(net: M.TopoDiffuser, bev, x_t, t):
-    """The network with the road logits exposed (for a stable BCE): -> (road_logits, eps_hat)."""
+def head_key(cfg: dict) -> str:
+    """Log/metadata name of the trajectory loss: `eps_mse` (diffusion) or `mtp` (the MTP baseline)."""
+    return "mtp" if "mtp" in cfg else "eps_mse"
+
+
+def road_logits_and_c(net: M.TopoDiffuser, bev):
     h = net.backbone(bev)
     hd = net.header
     for i in range(1, hd.n_convs + 1):
         h = getattr(hd, f"bn{i}")(getattr(hd, f"conv{i}")(h))
     logits = hd.road_head(h)
-    c = hd.condition(torch.sigmoid(logits))
-    return logits, net.denoise(x_t, t, c)
+    return logits, hd.condition(torch.sigmoid(logits))
+
+
+MTP_MIN_TRAVEL_M = 1.0  # below this final displacement the heading is noise: match by ADE
+
+
+def mtp_losses(cfg: dict, traj, mode_logits, fut):
+    """MTP's winner-takes-all loss (Cui et al. 2019): the matched mode is regressed (smooth L1 on
+    the normalised deltas) and classified (cross-entropy). As in the paper, the match is the mode
+    whose last point has the closest heading from the ego to the ground truth's last point;
+    matching by distance collapsed onto one mode here in the first 500 steps (mode CE -> 0.008).
+    Scenes whose ground truth ends within MTP_MIN_TRAVEL_M of the ego match by ADE."""
+    x0 = M.encode_traj(cfg, fut)  # [B, T, 2]
+    with torch.no_grad():
+        wp = M.decode_traj(cfg, traj)  # [B, M, T, 2] metres
+        ade = (wp - fut[:, None]).norm(dim=-1).mean(-1)  # [B, M]
+        heading = lambda p: torch.atan2(p[..., 0], p[..., 1])  # noqa: E731  (from +y, the ego's forward)
+        d = heading(wp[:, :, -1]) - heading(fut[:, None, -1])
+        ang = torch.atan2(torch.sin(d), torch.cos(d)).abs()  # wrapped to [0, pi]
+        moving = fut[:, -1].norm(dim=-1) >= MTP_MIN_TRAVEL_M
+        best = torch.where(moving, ang.argmin(1), ade.argmin(1))
+    chosen = traj[torch.arange(len(best)), best]
+    return F.smooth_l1_loss(chosen, x0) + F.cross_entropy(mode_logits, best)
 
 
 def losses(net, cfg, ab, bev, tgt, fut, t, eps):
-    x0 = M.encode_traj(cfg, fut)
-    x_t = M.q_sample(ab, x0, t, eps)
-    logits, eps_hat = forward(net, bev, x_t, t)
-    return F.mse_loss(eps_hat, eps), F.binary_cross_entropy_with_logits(logits, tgt)
+    """-> (trajectory loss: ε-MSE, or the MTP loss; road BCE)."""
+    logits, c = road_logits_and_c(net, bev)
+    bce = F.binary_cross_entropy_with_logits(logits, tgt)
+    if net.is_mtp:
+        return mtp_losses(cfg, *net.mtp(c), fut), bce
+    x_t = M.q_sample(ab, M.encode_traj(cfg, fut), t, eps)
+    return F.mse_loss(net.denoise(x_t, t, c), eps), bce
 
 
 # ----------------------------------------------------------------------------------------------
@@ -208,13 +236,14 @@ class Validator:
         if len(self.split) == 0:
             return {}
         net.eval()
-        tot = {"eps_mse": 0.0, "bce": 0.0}
+        hk = head_key(self.cfg)
+        tot = {hk: 0.0, "bce": 0.0}
         with torch.inference_mode():
             for i in range(0, len(self.split), self.batch):
                 idx = np.arange(i, min(i + self.batch, len(self.split)))
                 bev, tgt, fut = make_batch(self.split, idx, self.cfg, self.channels, None, self.aug)
                 mse, bce = losses(net, self.cfg, self.ab, bev, tgt, fut, self.t[idx], self.eps[idx])
-                tot["eps_mse"] += float(mse) * len(idx)
+                tot[hk] += float(mse) * len(idx)
                 tot["bce"] += float(bce) * len(idx)
         net.train()
         out = {k: v / len(self.split) for k, v in tot.items()}
@@ -233,7 +262,12 @@ class Validator:
                 bev, _, fut = make_batch(self.split, [i], self.cfg, self.channels, None, {})
                 x_T = torch.randn(K, T, 2, generator=g)
                 z = torch.randn(steps, K, T, 2, generator=g)
-                traj = M.decode_traj(self.cfg, net.sample(bev[0], K, steps, x_T, z))
+                if net.is_mtp:  # the K most probable modes
+                    deltas, logit = net.mtp(net.encode(bev)[1])
+                    x0 = deltas[0, logit[0].argsort(descending=True)[:K]]
+                else:
+                    x0 = net.sample(bev[0], K, steps, x_T, z)
+                traj = M.decode_traj(self.cfg, x0)
                 err = (traj - fut[0][None]).norm(dim=-1)  # [K, T]
                 ades.append(float(err.mean(1).min()))
                 fdes.append(float(err[:, -1].min()))
@@ -293,9 +327,11 @@ def plot(log_rows: list[dict], path: Path) -> None:
         return
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     s = [r["step"] for r in tr]
-    ax[0].plot(s, [r["eps_mse"] for r in tr], label="train ε-MSE", lw=0.8)
+    hk = "mtp" if "mtp" in tr[0] else "eps_mse"
+    name = {"mtp": "MTP loss", "eps_mse": "ε-MSE"}[hk]
+    ax[0].plot(s, [r[hk] for r in tr], label=f"train {name}", lw=0.8)
     if va:
-        ax[0].plot([r["step"] for r in va], [r["eps_mse"] for r in va], "o-", label="val ε-MSE")
+        ax[0].plot([r["step"] for r in va], [r[hk] for r in va], "o-", label=f"val {name}")
     ax[0].set_yscale("log")
     ax[1].plot(s, [r["bce"] for r in tr], label="train road BCE", lw=0.8)
     if va:
@@ -345,11 +381,18 @@ def main() -> None:
     ap.add_argument("--preset", default="compact", choices=["compact", "paper"])
     ap.add_argument("--epochs", type=int, default=120, help="upper bound; the time budget usually binds first")
     ap.add_argument("--minutes", type=float, default=60.0, help="hard wall-clock budget of the whole run")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="fixed step budget instead of the time plan (ablations: the same steps for every variant);"
+                         " --minutes stays a hard cap")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--schedule", choices=["cosine", "onecycle"], default="cosine")
     ap.add_argument("--lambda-road", type=float, default=1.0)
     ap.add_argument("--modalities", choices=list(MODALITY_CHANNELS), default="LMH")
+    ap.add_argument("--head", choices=["diffusion", "mtp"], default="diffusion",
+                    help="mtp: the MTP baseline (multi-hypothesis regression head with mode probabilities on the same encoder)")
+    ap.add_argument("--modes", type=int, default=5, help="MTP modes M")
+    ap.add_argument("--mtp-hidden", type=int, default=256, help="MTP head hidden width")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-dir", default=None, help="loss.png and log.jsonl (default: next to --out)")
     ap.add_argument("--max-train", type=int, default=None, help="use at most N training samples (seeded subset)")
@@ -409,7 +452,12 @@ def main() -> None:
     if a.flip > 0 and not sym:
         raise SystemExit("error: left-right flip needs a symmetric bev.x_range; pass --flip 0")
     cfg["traj_norm"] = traj_norm(train.future, flip=a.flip > 0)
+    if a.modalities != "LMH":
+        cfg["modalities"] = a.modalities
+    if a.head == "mtp":
+        cfg["mtp"] = {"modes": a.modes, "hidden": a.mtp_hidden}
     M.validate_config(cfg)
+    hk = head_key(cfg)
     channels = MODALITY_CHANNELS[a.modalities]
     aug = {"flip": a.flip, "route_shift_px": int(round(a.route_shift_m / cfg["bev"]["resolution"])),
            "channels_last": not a.no_channels_last}
@@ -434,12 +482,12 @@ def main() -> None:
               f"budget {a.minutes:g} min (deadline in {fmt_t(deadline - time.time())})")
 
     # --- loop ---
-    step, epoch, total = 0, 0, max_steps
+    step, epoch, total = 0, 0, (a.steps if a.steps is not None else max_steps)
     planned = False
     val_time = 0.0
     reserve = 15.0  # export + plot; grown by the measured val time below
     times: list[float] = []
-    win = {"eps_mse": [], "bce": []}
+    win = {hk: [], "bce": []}
     last_print = 0.0
     last_val: dict = {}
     last_train: dict = {}
@@ -465,7 +513,7 @@ def main() -> None:
             last_val = validate(net)
             val_time = time.time() - t_v
             log({"kind": "val", "epoch": epoch, "step": step, **last_val})
-            if planned:  # re-plan from the recent step time
+            if planned and a.steps is None:  # re-plan from the recent step time
                 recent = float(np.median(times[-200:]))
                 left = deadline - reserve - time.time()
                 per = recent + val_time / spe
@@ -473,7 +521,7 @@ def main() -> None:
                 step_time = recent
             if time.time() - last_print > PRINT_EVERY_S:
                 last_print = time.time()
-                log_print(f"epoch {epoch} done: val ε-MSE {last_val.get('eps_mse', float('nan')):.4f} "
+                log_print(f"epoch {epoch} done: val {hk} {last_val.get(hk, float('nan')):.4f} "
                           f"BCE {last_val.get('bce', float('nan')):.4f} (val {val_time:.1f} s)")
             perm = rng.permutation(len(train))
             pos = 0
@@ -497,7 +545,7 @@ def main() -> None:
         if not torch.isfinite(loss):
             raise SystemExit(f"error: loss became {float(loss)} at step {step}; try a lower --lr")
         times.append(time.time() - t0)
-        win["eps_mse"].append(float(mse.detach()))
+        win[hk].append(float(mse.detach()))
         win["bce"].append(float(bce.detach()))
         step += 1
         if step % LOG_EVERY_STEPS == 0:
@@ -513,9 +561,13 @@ def main() -> None:
             reserve = 15.0 + 2 * val_time + (0 if a.no_final_eval else min(30.0, 0.01 * a.minutes * 60))
             left = deadline - reserve - time.time()
             per = step_time + val_time / spe
-            total = min(max_steps, step + max(0, int(left / per)))
+            if a.steps is not None:  # a step budget: the lr schedule follows steps only
+                total = a.steps
+                sched.plan(time.time(), math.inf)
+            else:
+                total = min(max_steps, step + max(0, int(left / per)))
+                sched.plan(time.time(), deadline - reserve)
             planned = True
-            sched.plan(time.time(), deadline - reserve)
             log({"kind": "plan", "step": step, "step_time_s": step_time, "val_time_s": val_time, "planned_steps": total,
                  "max_steps": max_steps, "reserve_s": reserve})
             log_print(f"measured {step_time * 1000:.0f} ms/step (batch {a.batch}, fwd+bwd+Adam, {a.threads} threads), "
@@ -530,12 +582,12 @@ def main() -> None:
             eta = (total - step) * float(np.median(rec)) + (total - step) / spe * val_time
             eta = min(eta, deadline - reserve - time.time())
             lt = {k: float(np.mean(v)) for k, v in win.items() if v} or last_train
-            log_print(f"epoch {step / spe:6.2f} step {step}/{total}  ε-MSE {lt.get('eps_mse', float('nan')):.4f} "
+            log_print(f"epoch {step / spe:6.2f} step {step}/{total}  {hk} {lt.get(hk, float('nan')):.4f} "
                       f"BCE {lt.get('bce', float('nan')):.4f}  lr {lr:.2e} (p {sched.p:.2f})  {its:.2f} it/s  "
                       f"elapsed {fmt_t(el)}  ETA {fmt_t(eta)}")
     if step >= total and reason == "epochs" and total < max_steps:
-        reason = "time budget (planned steps done)"
-    if win["eps_mse"]:
+        reason = "step budget" if a.steps is not None else "time budget (planned steps done)"
+    if win[hk]:
         last_train = {k: float(np.mean(v)) for k, v in win.items()}
         log({"kind": "train", "step": step, "epoch": round(step / spe, 3), "lr": lr, **last_train})
     train_minutes = (time.time() - t_train0) / 60
@@ -547,8 +599,8 @@ def main() -> None:
         if extra:
             log({"kind": "eval", "step": step, **extra})
     log_print(f"stopped ({reason}) at step {step} = {step / spe:.2f} epochs after {train_minutes:.1f} min of training; "
-              f"final train ε-MSE {last_train.get('eps_mse', float('nan')):.4f} BCE {last_train.get('bce', float('nan')):.4f}; "
-              f"val ε-MSE {last_val.get('eps_mse', float('nan')):.4f} BCE {last_val.get('bce', float('nan')):.4f}"
+              f"final train {hk} {last_train.get(hk, float('nan')):.4f} BCE {last_train.get('bce', float('nan')):.4f}; "
+              f"val {hk} {last_val.get(hk, float('nan')):.4f} BCE {last_val.get('bce', float('nan')):.4f}"
               + (f"; hold-out minADE5 {extra['minADE5']:.2f} m minFDE5 {extra['minFDE5']:.2f} m ({extra['scenes']} scenes, 10 steps)" if extra else ""))
 
     # --- export ---
@@ -556,24 +608,25 @@ def main() -> None:
     dataset_desc = {"path": str(Path(a.data).resolve()), "format": meta["format"], "seed": meta.get("seed"),
                     "made_by": meta.get("made_by"), "train_sequences": meta["splits"]["train"], "n_train": len(train),
                     "n_val": len(val), "counts": meta.get("counts")}
-    final_train = last_train.get("eps_mse", float("nan")) + a.lambda_road * last_train.get("bce", float("nan"))
-    final_val = last_val.get("eps_mse", float("nan")) + a.lambda_road * last_val.get("bce", float("nan"))
+    final_train = last_train.get(hk, float("nan")) + a.lambda_road * last_train.get("bce", float("nan"))
+    final_val = last_val.get(hk, float("nan")) + a.lambda_road * last_val.get("bce", float("nan"))
     md = {
         "modalities": a.modalities,
+        "head": a.head,
         "epochs": f"{step / spe:.2f}",
         "steps": step,
         "minutes": f"{train_minutes:.2f}",
         "final_train_loss": f"{final_train:.6f}",
         "final_val_loss": f"{final_val:.6f}",
-        "final_train_eps_mse": f"{last_train.get('eps_mse', float('nan')):.6f}",
+        f"final_train_{hk}": f"{last_train.get(hk, float('nan')):.6f}",
         "final_train_road_bce": f"{last_train.get('bce', float('nan')):.6f}",
-        "final_val_eps_mse": f"{last_val.get('eps_mse', float('nan')):.6f}",
+        f"final_val_{hk}": f"{last_val.get(hk, float('nan')):.6f}",
         "final_val_road_bce": f"{last_val.get('bce', float('nan')):.6f}",
         "dataset": json.dumps(dataset_desc, separators=(",", ":")),
         "made_by": "train/train.py",
         "training": json.dumps({"batch": a.batch, "lr": a.lr, "schedule": a.schedule, "lambda_road": a.lambda_road,
                                 "flip": a.flip, "route_shift_px": aug["route_shift_px"], "clip_grad": a.clip_grad,
-                                "seed": a.seed, "budget_minutes": a.minutes, "stop_reason": reason,
+                                "seed": a.seed, "budget_minutes": a.minutes, "budget_steps": a.steps, "stop_reason": reason,
                                 "step_time_s": step_time, "torch": torch.__version__, "threads": a.threads},
                                separators=(",", ":")),
     }

@@ -135,6 +135,9 @@ struct EvalArgs {
     /// Write the rows as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Also evaluate the MTP baseline with these weights (`train/train.py --head mtp`), same scenes.
+    #[arg(long)]
+    mtp: Option<PathBuf>,
     /// Also run the denoising-steps ablation at these step counts (K from --samples), pooled.
     #[arg(long)]
     ablate_steps: Option<String>,
@@ -299,13 +302,16 @@ fn predict(a: PredictArgs) -> Result<()> {
     println!("weights: {} [{label}], preset {}, backend {}", a.weights.display(), cfg.name, out.backend);
     for (k, traj) in out.trajectories.iter().enumerate() {
         let end = traj.last().unwrap();
-        println!("  sample {k}: end point ({:+.2}, {:+.2}) m", end[0], end[1]);
+        match &out.mode_probs {
+            Some(p) => println!("  mode {k} (p = {:.3}): end point ({:+.2}, {:+.2}) m", p[k], end[0], end[1]),
+            None => println!("  sample {k}: end point ({:+.2}, {:+.2}) m", end[0], end[1]),
+        }
     }
+    let stage = if predictor.is_mtp() { "MTP head".to_string() } else { format!("denoising ({} steps)", a.sampling.steps) };
     println!(
-        "  time: encoder {:.1} ms, denoising {:.1} ms ({} steps), total {:.1} ms",
+        "  time: encoder {:.1} ms, {stage} {:.1} ms, total {:.1} ms",
         out.times.encoder_s * 1e3,
         out.times.denoise_s * 1e3,
-        a.sampling.steps,
         out.times.total_s * 1e3
     );
     if let Some(path) = &a.json {
@@ -319,6 +325,7 @@ fn predict(a: PredictArgs) -> Result<()> {
             "steps": a.sampling.steps,
             "noise": match &a.noise { Some(p) => json!({"file": p.display().to_string()}), None => json!({"seed": a.sampling.seed}) },
             "trajectories": out.trajectories,
+            "mode_probs": out.mode_probs,
             "timing_s": out.times,
             "dispatches": out.dispatches,
         });
@@ -506,7 +513,8 @@ fn eval(a: EvalArgs) -> Result<()> {
         max_scenes: a.max_scenes,
         progress: true,
     };
-    let rows = topodiffuser::eval::evaluate(&mut predictor, &data, &opts)?;
+    let mut mtp = a.mtp.as_deref().map(|w| Predictor::load(w, None, backend, a.sampling.samples)).transpose()?;
+    let rows = topodiffuser::eval::evaluate(&mut predictor, mtp.as_mut(), &data, &opts)?;
     println!(
         "weights {} ({}), backend {}, K = {}, N = {} steps",
         a.weights.display(),

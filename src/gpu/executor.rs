@@ -342,10 +342,14 @@ fn setup_op(plan: &Plan, op: &Op, n_train: usize) -> Result<OpSetup> {
                 None => (0, 0, 0.0),
             };
             let film_t_off = params.len();
-            let width = plan.film.width;
-            if let Some(off) = c.film {
+            let film = match (c.film, &plan.film) {
+                (Some(off), Some(f)) => Some((off, f)),
+                (None, _) => None,
+                (Some(_), None) => return Err(Error::Config("a FiLM Conv1d in a plan without FiLM tables".into())),
+            };
+            if let Some((off, f)) = film {
                 // This block's columns of the timestep table, [n_train, cout].
-                let table = p(plan.film.table_t);
+                let (table, width) = (p(f.table_t), f.width);
                 for t in 0..n_train {
                     params.extend_from_slice(&table[t * width + off..][..c.cout]);
                 }
@@ -369,14 +373,14 @@ fn setup_op(plan: &Plan, op: &Op, n_train: usize) -> Result<OpSetup> {
                 beta_off as u32,
                 u32_of(film_t_off, "conv1d params")?,
                 c.film.unwrap_or(0) as u32,
-                width as u32,
+                plan.film.as_ref().map_or(0, |f| f.width) as u32,
                 eps.to_bits(),
             ];
             OpSetup {
                 kernel: Kernel::Conv1d,
                 uniform,
                 params,
-                ins: [Some(Res::Buf(c.input)), c.input_b.map(Res::Buf), c.residual.map(Res::Buf), c.film.map(|_| Res::Buf(plan.film.cond))],
+                ins: [Some(Res::Buf(c.input)), c.input_b.map(Res::Buf), c.residual.map(Res::Buf), film.map(|(_, f)| Res::Buf(f.cond))],
                 outs: [Some(Res::Buf(c.output)), None],
                 grid: Grid::PerRow((c.cout as u32).div_ceil(cpg as u32)),
                 name: name(c.output),
@@ -446,14 +450,14 @@ fn buffer_sizes(plan: &Plan, max_rows: usize, n_train: usize) -> Vec<(String, u6
 /// `max_storage_buffer_binding_size` and `max_buffer_size`, the kernels' workgroup size, memory
 /// and binding counts, and every launch within `max_compute_workgroups_per_dimension`.
 pub fn check_limits(plan: &Plan, max_rows: usize, limits: &wgpu::Limits) -> Result<()> {
-    let n_train = plan.params[plan.film.table_t].shape[0];
+    let n_train = plan.num_train_timesteps;
     let setups =
         plan.encoder.iter().chain(&plan.step).chain(&plan.finish).map(|op| setup_op(plan, op, n_train)).collect::<Result<Vec<_>>>()?;
     check_setups(plan, &setups, max_rows, limits)
 }
 
 fn check_setups(plan: &Plan, setups: &[OpSetup], max_rows: usize, limits: &wgpu::Limits) -> Result<()> {
-    let n_train = plan.params[plan.film.table_t].shape[0];
+    let n_train = plan.num_train_timesteps;
     let cap = limits.max_storage_buffer_binding_size.min(limits.max_buffer_size);
     let too_big = |name: &str, bytes: u64| {
         Error::Gpu(format!(
@@ -525,6 +529,9 @@ struct Readback {
     first_eps: u64,
     road: u64,
     cond: u64,
+    /// The MTP baseline's mode logits (`n_logits` = 0 otherwise).
+    logits: u64,
+    n_logits: usize,
     ts: u64,
     size: u64,
 }
@@ -566,7 +573,7 @@ impl GpuBackend {
         }
         let gpu = &ctx.gpu;
         gpu.check()?;
-        let n_train = plan.params[plan.film.table_t].shape[0];
+        let n_train = plan.num_train_timesteps;
         let t = plan.waypoints;
         let all_ops: Vec<&Op> = plan.encoder.iter().chain(&plan.step).chain(&plan.finish).collect();
         let mut setups = all_ops.iter().map(|op| setup_op(plan, op, n_train)).collect::<Result<Vec<_>>>()?;
@@ -590,8 +597,10 @@ impl GpuBackend {
             let first_eps = sample + f(max_rows * 2 * t);
             let road = first_eps + f(max_rows * 2 * t);
             let cond = road + f(plan.buffer_len(plan.road_map, max_rows));
-            let ts = (cond + f(plan.buffer_len(plan.cond, max_rows))).next_multiple_of(8);
-            Readback { traj, sample, first_eps, road, cond, ts, size: ts + 32 }
+            let logits = cond + f(plan.buffer_len(plan.cond, max_rows));
+            let n_logits = plan.mtp.as_ref().map_or(0, |m| m.modes);
+            let ts = (logits + f(n_logits)).next_multiple_of(8);
+            Readback { traj, sample, first_eps, road, cond, logits, n_logits, ts, size: ts + 32 }
         };
 
         let setup = gpu.scope("allocating and uploading buffers", || {
@@ -1075,6 +1084,10 @@ impl Backend for GpuBackend {
         }
         enc.copy_buffer_to_buffer(&self.bufs[plan.road_map], 0, &self.staging, rb.road, road_bytes);
         enc.copy_buffer_to_buffer(&self.bufs[plan.cond], 0, &self.staging, rb.cond, cond_bytes);
+        let logit_bytes = rb.n_logits as u64 * 4;
+        if let Some(m) = &plan.mtp {
+            enc.copy_buffer_to_buffer(&self.bufs[m.logits], 0, &self.staging, rb.logits, logit_bytes);
+        }
         if let Some((_, qb)) = &self.queries {
             enc.copy_buffer_to_buffer(qb, 0, &self.staging, rb.ts, 32);
         }
@@ -1082,7 +1095,8 @@ impl Backend for GpuBackend {
         let has_ts = self.queries.is_some();
         let floats =
             |bytes: &[u8], off: u64, len: u64| -> Vec<f32> { bytemuck::cast_slice(&bytes[off as usize..(off + len) as usize]).to_vec() };
-        let (trajectories, sample, first_eps, road_map, cond, gpu_times) = self.submit_and_read(enc, &self.staging, rb.size, |b| {
+        let has_logits = plan.mtp.is_some();
+        let (trajectories, sample, first_eps, road_map, cond, mode_logits, gpu_times) = self.submit_and_read(enc, &self.staging, rb.size, |b| {
             let ts: Option<[u64; 4]> = has_ts.then(|| {
                 let mut v = [0u64; 4];
                 for (i, x) in v.iter_mut().enumerate() {
@@ -1103,6 +1117,7 @@ impl Backend for GpuBackend {
                 if steps > 0 { floats(b, rb.first_eps, per) } else { Vec::new() },
                 floats(b, rb.road, road_bytes),
                 floats(b, rb.cond, cond_bytes),
+                has_logits.then(|| floats(b, rb.logits, logit_bytes)),
                 gpu_times,
             )
         })?;
@@ -1115,6 +1130,7 @@ impl Backend for GpuBackend {
             first_eps,
             road_map,
             cond,
+            mode_logits,
             times: StageTimes { encoder_s, denoise_s, total_s, gpu: gpu_times },
             dispatches: Some(dispatches),
         })

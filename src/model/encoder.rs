@@ -153,8 +153,18 @@ pub fn build(b: &mut Builder, cfg: &ModelConfig) -> Result<EncoderOut> {
     let mut g = Enc { b, ops: Vec::new() };
     let bev = g.fm("bev", e.in_channels, cfg.bev.height, cfg.bev.width);
 
-    // Stem at full resolution.
-    let x = g.conv_bn("backbone.conv1", "backbone.bn1", bev, e.stem_channels, 3, 1, None, Act::Relu)?;
+    // Stem at full resolution. Channels outside the trained modalities are zero inputs, which is
+    // the same map as zero weights: zero them here, so both executors see one network.
+    let shape = vec![e.stem_channels, e.in_channels, 3, 3];
+    let mut w1 = g.b.tensor("backbone.conv1.weight", &shape)?;
+    let kept = cfg.modalities.channels();
+    for (i, k) in w1.chunks_exact_mut(9).enumerate() {
+        if !kept.contains(&(i % e.in_channels)) {
+            k.fill(0.0);
+        }
+    }
+    let p = g.b.fold_bn("backbone.conv1", w1, shape, None, "backbone.bn1")?;
+    let x = g.conv("backbone.conv1", bev, p, e.stem_channels, 3, 1, None, Act::Relu);
     let mut x = g.conv_bn("backbone.conv2", "backbone.bn2", x, e.stem_channels, 3, 1, None, Act::Relu)?;
 
     // block2..block5; keep c3, c4, c5 for the top-down path.

@@ -4,6 +4,7 @@
 //! under the upstream names, so a checkpoint maps one-to-one. BatchNorm is folded here.
 
 pub mod encoder;
+pub mod mtp;
 pub mod sampler;
 pub mod unet;
 
@@ -96,23 +97,34 @@ pub fn build(cfg: &ModelConfig, w: &WeightSource) -> Result<Plan> {
     cfg.validate()?;
     let mut b = Builder::new(w);
     let enc = encoder::build(&mut b, cfg)?;
-    let net = unet::build(&mut b, cfg, enc.cond)?;
     let mut encoder_ops = enc.ops;
-    encoder_ops.push(net.film_cond_op);
+    let (step, finish, film, sample, eps, trajectories, mtp_out) = match &cfg.mtp {
+        None => {
+            let net = unet::build(&mut b, cfg, enc.cond)?;
+            encoder_ops.push(net.film_cond_op);
+            (net.step_ops, vec![Op::Decode(net.decode)], Some(net.film), net.sample, Some(net.eps), net.trajectories, None)
+        }
+        Some(m) => {
+            let head = mtp::build(&mut b, cfg, m, enc.cond)?;
+            (Vec::new(), head.ops, None, head.sample, None, head.trajectories, Some(head.outputs))
+        }
+    };
     w.check_unused()?;
     Ok(Plan {
         buffers: b.buffers,
         params: b.params,
         encoder: encoder_ops,
-        step: net.step_ops,
-        finish: vec![Op::Decode(net.decode)],
-        film: net.film,
+        step,
+        finish,
+        film,
+        num_train_timesteps: cfg.schedule.num_train_timesteps,
+        mtp: mtp_out,
         bev: enc.bev,
         road_map: enc.road_map,
         cond: enc.cond,
-        sample: net.sample,
-        eps: net.eps,
-        trajectories: net.trajectories,
+        sample,
+        eps,
+        trajectories,
         waypoints: cfg.waypoints,
     })
 }
