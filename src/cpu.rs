@@ -1,4 +1,10 @@
 //! The CPU executor: runs a [`Plan`] over an arena allocated once, for up to `max_rows` rows.
+//!
+//! Threads: the encoder's ops split their own work (tiles of output pixels) over the cores.
+//! The denoising loop is split once per prediction instead: its ops are row-independent (every
+//! denoiser row is its own sample), so each core runs all N steps on its share of the K rows,
+//! with no synchronisation inside the loop. Per-op splitting was tried first and lost: the
+//! denoiser's ops take 10–80 µs, comparable to waking a sleeping worker thread.
 
 use std::time::Instant;
 
@@ -6,20 +12,66 @@ use crate::backend::{Backend, RawPrediction, Request, StageTimes};
 use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
-use crate::ops::{conv1d, conv2d, conv_transpose, linear, trajectory};
-use crate::plan::{Op, Plan};
+use crate::ops::{conv1d, conv2d, conv_transpose, linear, skinny_gemm, trajectory};
+use crate::plan::{Extent, Op, Plan};
 
-/// What the step ops need besides buffers.
+/// What an op needs besides buffers: which rows it runs on and the step's data.
+#[derive(Clone, Copy)]
 struct Ctx<'a> {
+    /// Rows in this part.
     rows: usize,
+    /// Global index of the part's first row (noise and FiLM scene lookups).
+    row0: usize,
     samples_per_scene: usize,
     step: Option<&'a StepCoefs>,
     noise: &'a Noise,
 }
 
+/// One thread's view of the arena: per buffer, its rows of this part (mutable), a read-only
+/// buffer shared by all parts, or nothing while an op holds it as its output.
+enum Slot<'a> {
+    Mut(&'a mut [f32]),
+    Shared(&'a [f32]),
+    Taken,
+}
+
+struct Bufs<'a>(Vec<Slot<'a>>);
+
+impl<'a> Bufs<'a> {
+    fn get(&self, id: usize) -> &[f32] {
+        match &self.0[id] {
+            Slot::Mut(s) => s,
+            Slot::Shared(s) => s,
+            Slot::Taken => unreachable!("an op reads its own output buffer {id}"),
+        }
+    }
+
+    fn take(&mut self, id: usize) -> &'a mut [f32] {
+        match std::mem::replace(&mut self.0[id], Slot::Taken) {
+            Slot::Mut(s) => s,
+            _ => unreachable!("buffer {id} is not writable in this part (the plan writes a shared buffer)"),
+        }
+    }
+
+    fn put(&mut self, id: usize, s: &'a mut [f32]) {
+        self.0[id] = Slot::Mut(s);
+    }
+}
+
+/// Read-only state every part shares.
+struct Shared<'a> {
+    plan: &'a Plan,
+    /// Per parameter: the Conv1d weights packed for the skinny GEMM, when the CPU runs it.
+    packed: &'a [Option<Vec<f32>>],
+}
+
 pub struct CpuBackend {
     bufs: Vec<Vec<f32>>,
-    scratch: Vec<f32>,
+    /// One scratch arena per denoising part (the first also serves the encoder).
+    scratch: [Vec<f32>; 2],
+    /// ε̂ of the first step, `[max_rows, 2, T]`.
+    first_eps: Vec<f32>,
+    packed: Vec<Option<Vec<f32>>>,
     max_rows: usize,
     threads: usize,
 }
@@ -35,85 +87,108 @@ fn scratch_len(op: &Op, rows: usize, threads: usize) -> usize {
     }
 }
 
+/// The buffer an op writes.
+fn output(op: &Op) -> usize {
+    match op {
+        Op::Conv2d(c) => c.output,
+        Op::ConvTranspose2d(c) => c.output,
+        Op::Linear(l) => l.output,
+        Op::Conv1d(c) => c.output,
+        Op::ConvTranspose1d(c) => c.output,
+        Op::DdpmStep(d) => d.sample,
+        Op::Decode(d) => d.output,
+    }
+}
+
+/// Runs one op of a part; `threads` is what the op itself may use.
+fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, threads: usize) {
+    let plan = sh.plan;
+    let p = |id: usize| plan.params[id].data.as_slice();
+    let out = output(op);
+    let y = bufs.take(out);
+    match op {
+        Op::Conv2d(c) => {
+            let res = c.residual.map(|r| bufs.get(r));
+            conv2d::conv2d(c, bufs.get(c.input), p(c.weight), p(c.bias), res, y, scratch, threads);
+        }
+        Op::ConvTranspose2d(c) => {
+            let add = c.add.map(|r| bufs.get(r));
+            conv_transpose::conv_transpose2d(c, bufs.get(c.input), p(c.weight), p(c.bias), add, y, scratch, threads);
+        }
+        Op::Linear(l) => linear::linear(l, bufs.get(l.input), p(l.weight), p(l.bias), y, scratch, threads),
+        Op::Conv1d(c) => {
+            let film = match (c.film, ctx.step, &plan.film) {
+                (Some(_), Some(step), Some(f)) => Some(conv1d::Film {
+                    t_row: &p(f.table_t)[step.t as usize * f.width..][..f.width],
+                    cond: bufs.get(f.cond),
+                    width: f.width,
+                    samples_per_scene: ctx.samples_per_scene,
+                    first_row: ctx.row0,
+                }),
+                _ => None,
+            };
+            let inputs = conv1d::Conv1dInputs {
+                a: bufs.get(c.input),
+                b: c.input_b.map(|b| bufs.get(b)),
+                residual: c.residual.map(|r| bufs.get(r)),
+                film,
+            };
+            let params = conv1d::Conv1dParams {
+                weight: p(c.weight),
+                weight_packed: sh.packed[c.weight].as_deref(),
+                bias: p(c.bias),
+                gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))),
+            };
+            conv1d::conv1d(c, ctx.rows, &inputs, &params, y, scratch);
+        }
+        Op::ConvTranspose1d(c) => {
+            conv_transpose::conv_transpose1d(c, ctx.rows, bufs.get(c.input), p(c.weight), p(c.bias), y, scratch, threads)
+        }
+        Op::DdpmStep(d) => {
+            let step = ctx.step.expect("DDPM op runs inside a step");
+            trajectory::ddpm_step(step, ctx.noise, ctx.row0, ctx.rows, plan.waypoints, y, bufs.get(d.eps));
+        }
+        Op::Decode(d) => trajectory::decode(d, ctx.rows, plan.waypoints, bufs.get(d.sample), y),
+    }
+    bufs.put(out, y);
+}
+
+/// All N denoising steps of one part; ε̂ of the first step is copied to `first_eps`.
+fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f32], ctx: Ctx, coefs: &[StepCoefs]) {
+    for (j, coefs) in coefs.iter().enumerate() {
+        let ctx = Ctx { step: Some(coefs), ..ctx };
+        for op in &sh.plan.step {
+            if let (0, Op::DdpmStep(d)) = (j, op) {
+                first_eps.copy_from_slice(&bufs.get(d.eps)[..first_eps.len()]);
+            }
+            run(sh, op, &mut bufs, scratch, &ctx, 1);
+        }
+    }
+}
+
 impl CpuBackend {
     /// Allocates every activation buffer and the scratch for up to `max_rows` denoiser rows.
     pub fn new(plan: &Plan, max_rows: usize) -> Self {
         let threads = rayon::current_num_threads().max(1);
+        for op in &plan.step {
+            // The row split hands each part only its rows of the per-row buffers.
+            assert_eq!(plan.buffers[output(op)].extent, Extent::PerRow, "step op {} writes a fixed buffer", op.kind());
+        }
         let bufs = (0..plan.buffers.len()).map(|i| vec![0f32; plan.buffer_len(i, max_rows)]).collect();
         let all_ops = plan.encoder.iter().chain(&plan.step).chain(&plan.finish);
-        let scratch = vec![0f32; all_ops.map(|op| scratch_len(op, max_rows, threads)).max().unwrap_or(0)];
-        CpuBackend { bufs, scratch, max_rows, threads }
-    }
-
-    fn run(&mut self, plan: &Plan, op: &Op, ctx: &Ctx) {
-        let threads = self.threads;
-        let p = |id: usize| plan.params[id].data.as_slice();
-        match op {
-            Op::Conv2d(c) => {
-                let mut y = std::mem::take(&mut self.bufs[c.output]);
-                let res = c.residual.map(|r| self.bufs[r].as_slice());
-                conv2d::conv2d(c, &self.bufs[c.input], p(c.weight), p(c.bias), res, &mut y, &mut self.scratch, threads);
-                self.bufs[c.output] = y;
-            }
-            Op::ConvTranspose2d(c) => {
-                let mut y = std::mem::take(&mut self.bufs[c.output]);
-                let add = c.add.map(|r| self.bufs[r].as_slice());
-                conv_transpose::conv_transpose2d(c, &self.bufs[c.input], p(c.weight), p(c.bias), add, &mut y, &mut self.scratch, threads);
-                self.bufs[c.output] = y;
-            }
-            Op::Linear(l) => {
-                let mut y = std::mem::take(&mut self.bufs[l.output]);
-                linear::linear(l, &self.bufs[l.input], p(l.weight), p(l.bias), &mut y, &mut self.scratch, threads);
-                self.bufs[l.output] = y;
-            }
-            Op::Conv1d(c) => {
-                let mut y = std::mem::take(&mut self.bufs[c.output]);
-                let film = match (c.film, ctx.step, &plan.film) {
-                    (Some(_), Some(step), Some(f)) => Some(conv1d::Film {
-                        t_row: &p(f.table_t)[step.t as usize * f.width..][..f.width],
-                        cond: &self.bufs[f.cond],
-                        width: f.width,
-                        samples_per_scene: ctx.samples_per_scene,
-                    }),
-                    _ => None,
-                };
-                let inputs = conv1d::Conv1dInputs {
-                    a: &self.bufs[c.input],
-                    b: c.input_b.map(|b| self.bufs[b].as_slice()),
-                    residual: c.residual.map(|r| self.bufs[r].as_slice()),
-                    film,
-                };
-                let params =
-                    conv1d::Conv1dParams { weight: p(c.weight), bias: p(c.bias), gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
-                conv1d::conv1d(c, ctx.rows, &inputs, &params, &mut y, &mut self.scratch, 1);
-                self.bufs[c.output] = y;
-            }
-            Op::ConvTranspose1d(c) => {
-                let mut y = std::mem::take(&mut self.bufs[c.output]);
-                conv_transpose::conv_transpose1d(
-                    c,
-                    ctx.rows,
-                    &self.bufs[c.input],
-                    p(c.weight),
-                    p(c.bias),
-                    &mut y,
-                    &mut self.scratch,
-                    threads,
-                );
-                self.bufs[c.output] = y;
-            }
-            Op::DdpmStep(d) => {
-                let step = ctx.step.expect("DDPM op runs inside a step");
-                let mut x = std::mem::take(&mut self.bufs[d.sample]);
-                trajectory::ddpm_step(step, ctx.noise, ctx.rows, plan.waypoints, &mut x, &self.bufs[d.eps]);
-                self.bufs[d.sample] = x;
-            }
-            Op::Decode(d) => {
-                let mut y = std::mem::take(&mut self.bufs[d.output]);
-                trajectory::decode(d, ctx.rows, plan.waypoints, &self.bufs[d.sample], &mut y);
-                self.bufs[d.output] = y;
+        let len = all_ops.map(|op| scratch_len(op, max_rows, threads)).max().unwrap_or(0);
+        let step_len = plan.step.iter().map(|op| scratch_len(op, max_rows.div_ceil(2), 1)).max().unwrap_or(0);
+        let mut packed = vec![None; plan.params.len()];
+        if skinny_gemm::available() {
+            for op in &plan.step {
+                if let Op::Conv1d(c) = op {
+                    let kk = (c.cin_a + c.cin_b) * c.k;
+                    packed[c.weight] = Some(skinny_gemm::pack(&plan.params[c.weight].data, c.cout, kk));
+                }
             }
         }
+        let first_eps = vec![0f32; max_rows * 2 * plan.waypoints];
+        CpuBackend { bufs, scratch: [vec![0f32; len], vec![0f32; step_len]], first_eps, packed, max_rows, threads }
     }
 
     /// The contents of buffer `id` (for debugging and tests).
@@ -137,33 +212,63 @@ impl Backend for CpuBackend {
             return Err(Error::arg("samples", format!("this predictor was built for at most {} samples, got {rows}", self.max_rows)));
         }
         let start = Instant::now();
+        let sh = Shared { plan, packed: &self.packed };
+        let ctx = Ctx { rows, row0: 0, samples_per_scene: req.samples, step: None, noise: &req.noise };
         self.bufs[plan.bev][..bev.len()].copy_from_slice(bev);
-        let ctx = Ctx { rows, samples_per_scene: req.samples, step: None, noise: &req.noise };
-        for op in &plan.encoder {
-            self.run(plan, op, &ctx);
+        {
+            let mut bufs = Bufs(self.bufs.iter_mut().map(|b| Slot::Mut(b.as_mut_slice())).collect());
+            for op in &plan.encoder {
+                run(&sh, op, &mut bufs, &mut self.scratch[0], &ctx, self.threads);
+            }
         }
         let encoder_s = start.elapsed().as_secs_f64();
 
         let t = plan.waypoints;
         trajectory::init_sample(&req.noise, rows, t, &mut self.bufs[plan.sample]);
-        let mut first_eps = Vec::new();
-        for (j, coefs) in req.coefs.iter().enumerate() {
-            let ctx = Ctx { step: Some(coefs), ..ctx };
-            for op in &plan.step {
-                if let (0, Op::DdpmStep(d)) = (j, op) {
-                    first_eps = self.bufs[d.eps][..rows * 2 * t].to_vec();
+        let per = 2 * t;
+        if !req.coefs.is_empty() {
+            // Two parts when there are two cores and two rows; part a gets the extra row.
+            let rows_a = if self.threads >= 2 && rows >= 2 { rows.div_ceil(2) } else { rows };
+            let (mut part_a, mut part_b) = (Vec::new(), Vec::new());
+            for (desc, b) in plan.buffers.iter().zip(self.bufs.iter_mut()) {
+                match desc.extent {
+                    Extent::PerRow => {
+                        let (a, rest) = b.split_at_mut(rows_a * desc.len);
+                        part_a.push(Slot::Mut(a));
+                        part_b.push(Slot::Mut(&mut rest[..(rows - rows_a) * desc.len]));
+                    }
+                    Extent::Fixed => {
+                        let s: &[f32] = b;
+                        part_a.push(Slot::Shared(s));
+                        part_b.push(Slot::Shared(s));
+                    }
                 }
-                self.run(plan, op, &ctx);
+            }
+            let (eps_a, eps_b) = self.first_eps[..rows * per].split_at_mut(rows_a * per);
+            let [scratch_a, scratch_b] = &mut self.scratch;
+            let ctx_a = Ctx { rows: rows_a, ..ctx };
+            let ctx_b = Ctx { rows: rows - rows_a, row0: rows_a, ..ctx };
+            let coefs = &req.coefs;
+            if rows_a == rows {
+                denoise(&sh, Bufs(part_a), scratch_a, eps_a, ctx_a, coefs);
+            } else {
+                rayon::join(
+                    || denoise(&sh, Bufs(part_a), scratch_a, eps_a, ctx_a, coefs),
+                    || denoise(&sh, Bufs(part_b), scratch_b, eps_b, ctx_b, coefs),
+                );
             }
         }
-        for op in &plan.finish {
-            self.run(plan, op, &ctx);
+        {
+            let mut bufs = Bufs(self.bufs.iter_mut().map(|b| Slot::Mut(b.as_mut_slice())).collect());
+            for op in &plan.finish {
+                run(&sh, op, &mut bufs, &mut self.scratch[0], &ctx, self.threads);
+            }
         }
         let total_s = start.elapsed().as_secs_f64();
         Ok(RawPrediction {
             trajectories: self.bufs[plan.trajectories][..rows * t * 2].to_vec(),
-            sample: self.bufs[plan.sample][..rows * 2 * t].to_vec(),
-            first_eps,
+            sample: self.bufs[plan.sample][..rows * per].to_vec(),
+            first_eps: if req.coefs.is_empty() { Vec::new() } else { self.first_eps[..rows * per].to_vec() },
             road_map: self.bufs[plan.road_map].clone(),
             cond: self.bufs[plan.cond].clone(),
             mode_logits: plan.mtp.as_ref().map(|m| self.bufs[m.logits][..m.modes].to_vec()),

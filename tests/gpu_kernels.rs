@@ -340,12 +340,12 @@ fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32) -> f32
     let plan = m.plan(vec![], vec![Op::Conv1d(op.clone())], vec![], Some((table, cond, width)), 8);
     let p = |id: usize| plan.params[id].data.as_slice();
     let film =
-        c.film.then(|| conv1d::Film { t_row: &p(table)[timestep as usize * width..][..width], cond: &cv, width, samples_per_scene: rows });
+        c.film.then(|| conv1d::Film { t_row: &p(table)[timestep as usize * width..][..width], cond: &cv, width, samples_per_scene: rows, first_row: 0 });
     let inputs = conv1d::Conv1dInputs { a: &av, b: (c.cin_b > 0).then_some(bv.as_slice()), residual: c.res.then_some(rv.as_slice()), film };
-    let params = conv1d::Conv1dParams { weight: p(wt), bias: p(bias), gn: op.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
+    let params = conv1d::Conv1dParams { weight: p(wt), weight_packed: None, bias: p(bias), gn: op.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
     let mut want = vec![0f32; rows * c.cout * t_out];
     let mut scratch = vec![0f32; conv1d::scratch_len(&op, rows)];
-    conv1d::conv1d(&op, rows, &inputs, &params, &mut want, &mut scratch, 1);
+    conv1d::conv1d(&op, rows, &inputs, &params, &mut want, &mut scratch);
 
     let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap();
     let coefs =
@@ -493,7 +493,7 @@ fn ddpm_init_step_and_decode_match_cpu_for_k_1_5_64_seeded_and_supplied() {
                 )
                 .unwrap();
             let mut want = x.clone();
-            trajectory::ddpm_step(&c, &seeded, rows, t, &mut want, &e);
+            trajectory::ddpm_step(&c, &seeded, 0, rows, t, &mut want, &e);
             let mut want_traj = vec![0f32; per];
             trajectory::decode(&decode, rows, t, &want, &mut want_traj);
             let (d1, d2) = (max_abs(&got[0], &want), max_abs(&got[1], &want_traj));
@@ -534,7 +534,7 @@ fn ddpm_init_step_and_decode_match_cpu_for_k_1_5_64_seeded_and_supplied() {
             )
             .unwrap();
         let mut want = x.clone();
-        trajectory::ddpm_step(&c, &supplied, rows, t, &mut want, &e);
+        trajectory::ddpm_step(&c, &supplied, 0, rows, t, &mut want, &e);
         assert!(max_abs(&got[0], &want) <= DDPM_ABS, "supplied-noise step rows {rows}: {}", max_abs(&got[0], &want));
     }
     println!("ddpm worst absolute error {worst:.2e} (tolerance {DDPM_ABS:.0e})");

@@ -14,6 +14,36 @@ pub fn mish(x: f32) -> f32 {
     x * q / (q + 2.0)
 }
 
+/// `eˣ` for `x ≤ 88`, branch-free so that loops over slices vectorise (Cephes' `expf` scheme):
+/// `x = k ln 2 + r` with `|r| ≤ ln 2 / 2` (ln 2 split in two so `k ln 2` is exact), a degree-7
+/// minimax polynomial for `eʳ`, and `2ᵏ` built in the exponent bits. Within 2 ulp of libm
+/// (tested); inputs below −87 flush towards 0, where `eˣ` leaves f32's normal range anyway.
+#[inline(always)]
+pub fn exp_fast(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    // Adding 1.5·2²³ rounds to the nearest integer and leaves it in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.max(-87.0);
+    let shifted = x * LOG2E + ROUND;
+    let k = shifted - ROUND;
+    let r = x - k * C1 - k * C2;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 0.5;
+    let two_k = f32::from_bits((shifted.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127)) << 23);
+    (p * r * r + r + 1.0) * two_k
+}
+
+/// [`mish`] over a slice in place, branch-free (vectorises); the same formula with [`exp_fast`].
+pub fn mish_slice(v: &mut [f32]) {
+    for x in v {
+        let n = exp_fast(x.min(20.0));
+        let q = n * (n + 2.0);
+        let m = *x * q / (q + 2.0);
+        *x = if *x > 20.0 { *x } else { m };
+    }
+}
+
 #[inline]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
@@ -40,5 +70,24 @@ mod tests {
             assert!((mish(x) as f64 - want).abs() <= 1e-6 * want.abs().max(1.0), "mish({x})");
         }
         assert_eq!(mish(0.0), 0.0);
+    }
+
+    #[test]
+    fn exp_fast_is_within_2_ulp_of_libm_and_mish_slice_matches_mish() {
+        let mut worst_ulp = 0i32;
+        let mut x = -87.0f32;
+        while x <= 20.0 {
+            let (a, b) = (exp_fast(x), x.exp());
+            worst_ulp = worst_ulp.max((a.to_bits() as i32 - b.to_bits() as i32).abs());
+            x += 0.000_731;
+        }
+        assert!(worst_ulp <= 2, "exp_fast: {worst_ulp} ulp from libm");
+        let xs: Vec<f32> = (0..4000).map(|i| -40.0 + i as f32 * 0.017).collect();
+        let mut v = xs.clone();
+        mish_slice(&mut v);
+        for (&x, &m) in xs.iter().zip(&v) {
+            let want = mish(x);
+            assert!((m - want).abs() <= 4.0 * f32::EPSILON * want.abs().max(1e-30) + 1e-37, "mish_slice({x}) = {m}, mish = {want}");
+        }
     }
 }

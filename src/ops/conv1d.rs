@@ -1,8 +1,9 @@
 //! 1-D convolution over `[R, C, T]` on the CPU, with the ResBlock epilogue fused:
 //! bias → GroupNorm + Mish → FiLM bias → residual.
 
-use super::act::mish;
+use super::act::mish_slice;
 use super::gemm::{sgemm, View};
+use super::skinny_gemm;
 use crate::plan::Conv1d;
 
 /// The FiLM bias of one step: `table_t[t]` plus the scene's condition terms.
@@ -13,8 +14,10 @@ pub struct Film<'a> {
     /// `[scenes, width]`.
     pub cond: &'a [f32],
     pub width: usize,
-    /// Denoiser rows per scene (K): row `r` belongs to scene `r / K`.
+    /// Denoiser rows per scene (K): global row `first_row + r` belongs to scene `(first_row + r) / K`.
     pub samples_per_scene: usize,
+    /// Global index of the op's first row (the CPU executor runs parts of the rows).
+    pub first_row: usize,
 }
 
 /// The op's inputs other than the weights.
@@ -28,6 +31,9 @@ pub struct Conv1dInputs<'a> {
 /// Parameters: weight, bias and, with GroupNorm, gamma and beta.
 pub struct Conv1dParams<'a> {
     pub weight: &'a [f32],
+    /// The weight packed for the skinny GEMM ([`skinny_gemm::pack`]) when the CPU runs it;
+    /// `None` uses the general GEMM on `weight`.
+    pub weight_packed: Option<&'a [f32]>,
     pub bias: &'a [f32],
     pub gn: Option<(&'a [f32], &'a [f32])>,
 }
@@ -38,63 +44,202 @@ pub fn scratch_len(op: &Conv1d, rows: usize) -> usize {
     n * ((op.cin_a + op.cin_b) * op.k + op.cout)
 }
 
-pub fn conv1d(op: &Conv1d, rows: usize, inp: &Conv1dInputs, p: &Conv1dParams, y: &mut [f32], scratch: &mut [f32], threads: usize) {
-    let cin = op.cin_a + op.cin_b;
-    let kk = cin * op.k;
+/// `y = epilogue(W · im2col(x))` for all `rows` at once: one GEMM with `n = rows·t_out`
+/// columns, written transposed (`[n, cout]`), then the epilogue row by row.
+pub fn conv1d(op: &Conv1d, rows: usize, inp: &Conv1dInputs, p: &Conv1dParams, y: &mut [f32], scratch: &mut [f32]) {
+    let kk = (op.cin_a + op.cin_b) * op.k;
     let n = rows * op.t_out;
     let (col, out) = scratch.split_at_mut(kk * n);
-    im2col(op, rows, inp.a, inp.b, &mut col[..kk * n]);
+    let col = &mut col[..kk * n];
+    im2col(op, rows, inp.a, inp.b, col);
     let out = &mut out[..op.cout * n];
-    sgemm(op.cout, n, kk, View::row_major(p.weight, kk), View::row_major(col, n), out, n, 1, false, threads);
+    match p.weight_packed {
+        Some(wt) => skinny_gemm::gemm_wt(op.cout, n, kk, wt, col, out),
+        None => sgemm(op.cout, n, kk, View::row_major(p.weight, kk), View::row_major(col, n), out, 1, op.cout, false, 1),
+    }
+    let block = op.cout * op.t_out;
+    for (r, dst) in y[..rows * block].chunks_mut(block).enumerate() {
+        epilogue(op, inp, p, out, r, dst);
+    }
+}
 
+/// Row `r`'s output `[cout, t]` from the GEMM result `out [n, cout]`, one GroupNorm group (or,
+/// without GroupNorm, all channels) at a time over its contiguous `[channels, t]` block: bias;
+/// then GroupNorm (statistics in f64, two passes) and Mish, vectorised; then FiLM bias and residual.
+fn epilogue(op: &Conv1d, inp: &Conv1dInputs, p: &Conv1dParams, out: &[f32], r: usize, dst: &mut [f32]) {
     let t = op.t_out;
-    for r in 0..rows {
-        for co in 0..op.cout {
-            let dst = &mut y[(r * op.cout + co) * t..][..t];
-            for (i, d) in dst.iter_mut().enumerate() {
-                *d = out[co * n + r * t + i] + p.bias[co];
-            }
+    let group = match (&op.gn_mish, p.gn) {
+        (Some(gn), Some(gb)) => Some((gn.eps as f64, gb)),
+        _ => None,
+    };
+    let per_group = op.gn_mish.as_ref().map_or(op.cout, |gn| op.cout / gn.groups);
+    for (g, block) in dst.chunks_mut(per_group * t).enumerate() {
+        let c0 = g * per_group;
+        for (i, d) in block.chunks_mut(t).enumerate() {
+            let (co, b) = (c0 + i, p.bias[c0 + i]);
+            d.iter_mut().enumerate().for_each(|(to, d)| *d = out[(r * t + to) * op.cout + co] + b);
         }
-        let block = &mut y[r * op.cout * t..(r + 1) * op.cout * t];
-        if let (Some(gn), Some((gamma, beta))) = (&op.gn_mish, p.gn) {
-            let per_group = op.cout / gn.groups * t;
-            for (g, vals) in block.chunks_mut(per_group).enumerate() {
-                let mean = vals.iter().map(|&v| v as f64).sum::<f64>() / per_group as f64;
-                let var = vals.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / per_group as f64;
-                let inv = 1.0 / (var + gn.eps as f64).sqrt();
-                for (i, v) in vals.iter_mut().enumerate() {
-                    let c = g * (op.cout / gn.groups) + i / t;
-                    *v = mish((((*v as f64 - mean) * inv) as f32) * gamma[c] + beta[c]);
-                }
+        if let Some((eps, (gamma, beta))) = group {
+            let len = block.len() as f64;
+            let mean = block.iter().map(|&v| v as f64).sum::<f64>() / len;
+            let var = block.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / len;
+            let inv = 1.0 / (var + eps).sqrt();
+            for (i, d) in block.chunks_mut(t).enumerate() {
+                let (gm, bt) = (gamma[c0 + i], beta[c0 + i]);
+                d.iter_mut().for_each(|v| *v = (((*v as f64 - mean) * inv) as f32) * gm + bt);
             }
+            mish_slice(block);
         }
         if let (Some(off), Some(f)) = (op.film, inp.film) {
-            let scene = &f.cond[(r / f.samples_per_scene) * f.width..][..f.width];
-            for co in 0..op.cout {
-                let bias = f.t_row[off + co] + scene[off + co];
-                block[co * t..(co + 1) * t].iter_mut().for_each(|v| *v += bias);
+            let scene = &f.cond[((f.first_row + r) / f.samples_per_scene) * f.width + off..];
+            for (i, d) in block.chunks_mut(t).enumerate() {
+                let add = f.t_row[off + c0 + i] + scene[c0 + i];
+                d.iter_mut().for_each(|v| *v += add);
             }
         }
         if let Some(res) = inp.residual {
-            for (v, &rv) in block.iter_mut().zip(&res[r * op.cout * t..(r + 1) * op.cout * t]) {
-                *v += rv;
-            }
+            let res = &res[(r * op.cout + c0) * t..][..block.len()];
+            block.iter_mut().zip(res).for_each(|(v, &x)| *v += x);
         }
     }
 }
 
 /// im2col over every row: `col[(ci·k + j), r·t_out + to] = x[r, ci, to·s − pad + j]` (0 outside).
+/// The valid `to` of tap `j` are a range `[lo, hi)` computed once per tap; the segments are only
+/// 2–8 floats long, so they are copied by plain loops rather than `memcpy` calls.
 fn im2col(op: &Conv1d, rows: usize, a: &[f32], b: Option<&[f32]>, col: &mut [f32]) {
-    let n = rows * op.t_out;
-    for ci in 0..op.cin_a + op.cin_b {
-        let (src, c, cn) = if ci < op.cin_a { (a, ci, op.cin_a) } else { (b.expect("concat input"), ci - op.cin_a, op.cin_b) };
-        for j in 0..op.k {
+    let (n, t_out, s, t_in) = (rows * op.t_out, op.t_out, op.stride, op.t_in);
+    for j in 0..op.k {
+        // to·s + j − pad ∈ [0, t_in)  ⇔  to ∈ [lo, hi)
+        let lo = op.pad.saturating_sub(j).div_ceil(s).min(t_out);
+        let hi = ((t_in + op.pad).saturating_sub(j)).div_ceil(s).clamp(lo, t_out);
+        let first = (lo * s + j).saturating_sub(op.pad);
+        for ci in 0..op.cin_a + op.cin_b {
+            let (src, c, cn) = if ci < op.cin_a { (a, ci, op.cin_a) } else { (b.expect("concat input"), ci - op.cin_a, op.cin_b) };
             let dst = &mut col[(ci * op.k + j) * n..][..n];
-            for r in 0..rows {
-                let x = &src[(r * cn + c) * op.t_in..][..op.t_in];
-                for to in 0..op.t_out {
-                    let ti = (to * op.stride + j) as isize - op.pad as isize;
-                    dst[r * op.t_out + to] = if ti >= 0 && (ti as usize) < op.t_in { x[ti as usize] } else { 0.0 };
+            for (r, d) in dst.chunks_exact_mut(t_out).enumerate() {
+                let x = &src[(r * cn + c) * t_in..][..t_in];
+                d[..lo].fill(0.0);
+                for (q, v) in d[lo..hi].iter_mut().enumerate() {
+                    *v = x[first + q * s];
+                }
+                d[hi..].fill(0.0);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plan::GroupNormMish;
+
+    /// Direct convolution + epilogue in f64, the definition the fast path must match.
+    fn reference(op: &Conv1d, rows: usize, inp: &Conv1dInputs, p: &Conv1dParams) -> Vec<f64> {
+        let cin = op.cin_a + op.cin_b;
+        let t = op.t_out;
+        let mut y = vec![0f64; rows * op.cout * t];
+        for r in 0..rows {
+            for co in 0..op.cout {
+                for to in 0..t {
+                    let mut acc = p.bias[co] as f64;
+                    for ci in 0..cin {
+                        for j in 0..op.k {
+                            let ti = (to * op.stride + j) as isize - op.pad as isize;
+                            if ti >= 0 && (ti as usize) < op.t_in {
+                                let x = if ci < op.cin_a {
+                                    inp.a[(r * op.cin_a + ci) * op.t_in + ti as usize]
+                                } else {
+                                    inp.b.unwrap()[(r * op.cin_b + ci - op.cin_a) * op.t_in + ti as usize]
+                                };
+                                acc += p.weight[(co * cin + ci) * op.k + j] as f64 * x as f64;
+                            }
+                        }
+                    }
+                    y[(r * op.cout + co) * t + to] = acc;
+                }
+            }
+            let block = &mut y[r * op.cout * t..(r + 1) * op.cout * t];
+            if let (Some(gn), Some((gamma, beta))) = (&op.gn_mish, p.gn) {
+                let per = op.cout / gn.groups * t;
+                for (g, vals) in block.chunks_mut(per).enumerate() {
+                    let mean = vals.iter().sum::<f64>() / per as f64;
+                    let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / per as f64;
+                    for (i, v) in vals.iter_mut().enumerate() {
+                        let c = g * (op.cout / gn.groups) + i / t;
+                        let z = (*v - mean) / (var + gn.eps as f64).sqrt() * gamma[c] as f64 + beta[c] as f64;
+                        *v = z * (z.exp().ln_1p()).tanh();
+                    }
+                }
+            }
+            for co in 0..op.cout {
+                for to in 0..t {
+                    let i = (r * op.cout + co) * t + to;
+                    if let (Some(off), Some(f)) = (op.film, inp.film) {
+                        y[i] += (f.t_row[off + co] + f.cond[((f.first_row + r) / f.samples_per_scene) * f.width + off + co]) as f64;
+                    }
+                    if let Some(res) = inp.residual {
+                        y[i] += res[i] as f64;
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    fn values(n: usize, salt: usize) -> Vec<f32> {
+        (0..n).map(|i| (((i * 7919 + salt * 104_729) % 2003) as f32 / 1001.0 - 1.0) * 0.5).collect()
+    }
+
+    #[test]
+    fn both_gemm_paths_match_the_direct_definition() {
+        // (cin_a, cin_b, cout, t_in, k, stride, pad, groupnorm+film+residual)
+        let cases = [(6, 0, 40, 8, 3, 1, 1, true), (5, 3, 16, 8, 5, 1, 2, true), (7, 0, 33, 9, 3, 2, 1, false), (4, 0, 8, 3, 1, 1, 0, false)];
+        for &(cin_a, cin_b, cout, t_in, k, stride, pad, full) in &cases {
+            let t_out = (t_in + 2 * pad - k) / stride + 1;
+            let groups = if cout % 8 == 0 { 8 } else { 1 };
+            let op = Conv1d {
+                input: 0,
+                input_b: (cin_b > 0).then_some(1),
+                cin_a,
+                cin_b,
+                output: 2,
+                weight: 0,
+                bias: 1,
+                cout,
+                t_in,
+                t_out,
+                k,
+                stride,
+                pad,
+                gn_mish: full.then_some(GroupNormMish { gamma: 2, beta: 3, groups, eps: 1e-5 }),
+                film: full.then_some(3),
+                residual: full.then_some(3),
+            };
+            for rows in [1, 5] {
+                let (a, b) = (values(rows * cin_a * t_in, 1), values(rows * cin_b * t_in, 2));
+                let (w, bias) = (values(cout * (cin_a + cin_b) * k, 3), values(cout, 4));
+                let (gamma, beta) = (values(cout, 5).iter().map(|g| 1.0 + g).collect::<Vec<_>>(), values(cout, 6));
+                let (t_row, cond, res) = (values(cout + 3, 7), values(2 * (cout + 3), 8), values(rows * cout * t_out, 9));
+                let inp = Conv1dInputs {
+                    a: &a,
+                    b: (cin_b > 0).then_some(b.as_slice()),
+                    residual: full.then_some(res.as_slice()),
+                    film: full.then_some(Film { t_row: &t_row, cond: &cond, width: cout + 3, samples_per_scene: 3, first_row: 1 }),
+                };
+                let wt = skinny_gemm::pack(&w, cout, (cin_a + cin_b) * k);
+                let gn = full.then_some((gamma.as_slice(), beta.as_slice()));
+                let general = Conv1dParams { weight: &w, weight_packed: None, bias: &bias, gn };
+                let skinny = Conv1dParams { weight_packed: Some(&wt), ..general };
+                let want = reference(&op, rows, &inp, &general);
+                let paths = if skinny_gemm::available() { vec![("general", &general), ("skinny", &skinny)] } else { vec![("general", &general)] };
+                for (path, p) in paths {
+                    let mut y = vec![0f32; rows * cout * t_out];
+                    let mut scratch = vec![0f32; scratch_len(&op, rows)];
+                    conv1d(&op, rows, &inp, p, &mut y, &mut scratch);
+                    for (i, (&got, &w)) in y.iter().zip(&want).enumerate() {
+                        assert!((got as f64 - w).abs() <= 1e-5 * w.abs().max(1.0), "case {cin_a}+{cin_b}->{cout} k{k} s{stride} rows {rows} {path} [{i}]: {got} vs {w}");
+                    }
                 }
             }
         }

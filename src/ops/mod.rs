@@ -9,4 +9,5 @@ pub mod conv2d;
 pub mod conv_transpose;
 pub mod gemm;
 pub mod linear;
+pub mod skinny_gemm;
 pub mod trajectory;

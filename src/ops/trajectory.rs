@@ -15,13 +15,14 @@ pub fn init_sample(noise: &Noise, rows: usize, t: usize, sample: &mut [f32]) {
     }
 }
 
-/// One DDPM update of every element of the sample, in place.
-pub fn ddpm_step(c: &StepCoefs, noise: &Noise, rows: usize, t: usize, sample: &mut [f32], eps: &[f32]) {
+/// One DDPM update of every element of `rows` rows of the sample, in place; the slices start at
+/// global row `row0` (the noise is keyed by the global row).
+pub fn ddpm_step(c: &StepCoefs, noise: &Noise, row0: usize, rows: usize, t: usize, sample: &mut [f32], eps: &[f32]) {
     for r in 0..rows {
         for d in 0..2 {
             for w in 0..t {
                 let i = (r * 2 + d) * t + w;
-                let z = if c.t > 0 { noise.value(c.noise_step as usize, r, w * 2 + d) } else { 0.0 };
+                let z = if c.t > 0 { noise.value(c.noise_step as usize, row0 + r, w * 2 + d) } else { 0.0 };
                 sample[i] = ddpm_update(c, sample[i], eps[i], z);
             }
         }
