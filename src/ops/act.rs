@@ -35,12 +35,39 @@ pub fn exp_fast(x: f32) -> f32 {
 }
 
 /// [`mish`] over a slice in place, branch-free (vectorises); the same formula with [`exp_fast`].
+#[inline]
 pub fn mish_slice(v: &mut [f32]) {
     for x in v {
         let n = exp_fast(x.min(20.0));
         let q = n * (n + 2.0);
         let m = *x * q / (q + 2.0);
         *x = if *x > 20.0 { *x } else { m };
+    }
+}
+
+/// `dst[i] = act(src[i] + bias + res[i])` over slices (`src = None`: in place, from `dst`), with
+/// the activation chosen once outside the loop so each variant vectorises (the sigmoid through
+/// [`exp_fast`], within 2 ulp of libm).
+#[inline]
+pub fn bias_act(act: Act, dst: &mut [f32], src: Option<&[f32]>, bias: f32, res: Option<&[f32]>) {
+    #[inline(always)]
+    fn go(dst: &mut [f32], src: Option<&[f32]>, bias: f32, res: Option<&[f32]>, f: impl Fn(f32) -> f32) {
+        let n = dst.len();
+        match (src, res) {
+            (Some(s), Some(r)) => dst.iter_mut().zip(&s[..n]).zip(&r[..n]).for_each(|((d, &s), &r)| *d = f(s + bias + r)),
+            (Some(s), None) => dst.iter_mut().zip(&s[..n]).for_each(|(d, &s)| *d = f(s + bias)),
+            (None, Some(r)) => dst.iter_mut().zip(&r[..n]).for_each(|(d, &r)| *d = f(*d + bias + r)),
+            (None, None) => dst.iter_mut().for_each(|d| *d = f(*d + bias)),
+        }
+    }
+    match act {
+        Act::None => go(dst, src, bias, res, |x| x),
+        Act::Relu => go(dst, src, bias, res, |x| x.max(0.0)),
+        Act::Sigmoid => go(dst, src, bias, res, |x| 1.0 / (1.0 + exp_fast(-x))),
+        Act::Mish => {
+            go(dst, src, bias, res, |x| x);
+            mish_slice(dst);
+        }
     }
 }
 
@@ -83,6 +110,12 @@ mod tests {
         }
         assert!(worst_ulp <= 2, "exp_fast: {worst_ulp} ulp from libm");
         let xs: Vec<f32> = (0..4000).map(|i| -40.0 + i as f32 * 0.017).collect();
+        let mut sig = vec![0f32; xs.len()];
+        bias_act(Act::Sigmoid, &mut sig, Some(&xs), 0.25, None);
+        for (&x, &s) in xs.iter().zip(&sig) {
+            let want = sigmoid(x + 0.25);
+            assert!((s - want).abs() <= 4.0 * f32::EPSILON * want, "sigmoid({x} + 0.25) = {s}, want {want}");
+        }
         let mut v = xs.clone();
         mish_slice(&mut v);
         for (&x, &m) in xs.iter().zip(&v) {

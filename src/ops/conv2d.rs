@@ -12,15 +12,16 @@ const TILE_FLOATS: usize = 128 * 1024;
 /// A raw output pointer shared by threads that write disjoint elements.
 #[derive(Clone, Copy)]
 struct OutPtr(*mut f32);
-// SAFETY: every user writes a disjoint set of indices (one column range per thread).
+// SAFETY: every user writes a disjoint set of indices (its own tiles' columns).
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
 impl OutPtr {
     /// # Safety
-    /// `idx` must be in bounds, and no other thread may access it concurrently.
-    unsafe fn write(&self, idx: usize, v: f32) {
-        unsafe { *self.0.add(idx) = v };
+    /// `at..at + len` must be in bounds, and no other thread may access it while the slice lives.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, at: usize, len: usize) -> &mut [f32] {
+        unsafe { std::slice::from_raw_parts_mut(self.0.add(at), len) }
     }
 }
 
@@ -48,11 +49,9 @@ pub fn conv2d(op: &Conv2d, x: &[f32], w: &[f32], b: &[f32], residual: Option<&[f
     let p_all = op.oh * op.ow;
     if is_pointwise(op) {
         sgemm(op.cout, p_all, op.cin, View::row_major(w, op.cin), View::row_major(x, p_all), y, p_all, 1, false, threads);
-        y.par_chunks_mut(p_all).enumerate().for_each(|(co, plane)| {
+        y[..op.cout * p_all].par_chunks_mut(p_all).enumerate().for_each(|(co, plane)| {
             let res = residual.map(|r| &r[co * p_all..(co + 1) * p_all]);
-            for (i, v) in plane.iter_mut().enumerate() {
-                *v = act::apply(op.act, *v + b[co] + res.map_or(0.0, |r| r[i]));
-            }
+            act::bias_act(op.act, plane, None, b[co], res);
         });
         return;
     }
@@ -70,13 +69,11 @@ pub fn conv2d(op: &Conv2d, x: &[f32], w: &[f32], b: &[f32], residual: Option<&[f
             im2col(op, x, p0, n, &mut col[..kk * n]);
             sgemm(op.cout, n, kk, View::row_major(w, kk), View::row_major(col, n), tile_out, n, 1, false, 1);
             for co in 0..op.cout {
-                for i in 0..n {
-                    let idx = co * p_all + p0 + i;
-                    let v = tile_out[co * n + i] + b[co] + residual.map_or(0.0, |r| r[idx]);
-                    // SAFETY: `idx` lies in this tile's columns, which no other thread writes,
-                    // and inside `y` by the assert above.
-                    unsafe { out.write(idx, act::apply(op.act, v)) };
-                }
+                let at = co * p_all + p0;
+                // SAFETY: `at..at + n` are this tile's columns of channel `co`: inside `y` by the
+                // assert above, and no other thread touches them while this slice lives.
+                let dst = unsafe { out.slice(at, n) };
+                act::bias_act(op.act, dst, Some(&tile_out[co * n..][..n]), b[co], residual.map(|r| &r[at..at + n]));
             }
         }
     });
@@ -111,10 +108,13 @@ fn im2col(op: &Conv2d, x: &[f32], p0: usize, n: usize, col: &mut [f32]) {
                             dst[lo..hi].copy_from_slice(&src[start as usize..start as usize + hi - lo]);
                             dst[hi..].fill(0.0);
                         } else {
-                            // Column ox reads ox·s + kx − pad.
-                            for (j, d) in dst.iter_mut().enumerate() {
-                                let ix = ((ox0 + j) * s + kx).wrapping_sub(pad);
-                                *d = if ix < op.w { src[ix] } else { 0.0 };
+                            // Column ox reads ox·s + kx − pad, inside the row for ox in [lo, hi).
+                            let lo = pad.saturating_sub(kx).div_ceil(s).clamp(ox0, ox0 + len) - ox0;
+                            let hi = (op.w + pad).saturating_sub(kx).div_ceil(s).clamp(ox0 + lo, ox0 + len) - ox0;
+                            dst[..lo].fill(0.0);
+                            dst[hi..].fill(0.0);
+                            for (j, d) in dst[lo..hi].iter_mut().enumerate() {
+                                *d = src[(ox0 + lo + j) * s + kx - pad];
                             }
                         }
                     }

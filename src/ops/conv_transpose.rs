@@ -2,8 +2,9 @@
 
 use rayon::prelude::*;
 
+use super::act;
 use super::gemm::{sgemm, View};
-use crate::plan::{ConvTranspose1d, ConvTranspose2d};
+use crate::plan::{Act, ConvTranspose1d, ConvTranspose2d};
 
 /// Scratch floats for [`conv_transpose2d`].
 pub fn scratch_len_2d(op: &ConvTranspose2d) -> usize {
@@ -28,23 +29,25 @@ pub fn conv_transpose2d(
     sgemm(ck, hw, op.cin, View::transposed(w, ck), View::row_major(x, hw), col, hw, 1, false, threads);
     let col = &*col;
     let plane = op.oh * op.ow;
+    let s = op.stride;
+    // Input index range `[lo, hi)` whose output `i·s + tap − pad` lands in `[0, len)`.
+    let range = |tap: usize, n_in: usize, len: usize| {
+        let lo = op.pad.saturating_sub(tap).div_ceil(s).min(n_in);
+        let hi = (len + op.pad).saturating_sub(tap).div_ceil(s).clamp(lo, n_in);
+        (lo, hi)
+    };
     y[..op.cout * plane].par_chunks_mut(plane).enumerate().for_each(|(co, out)| {
-        for (i, v) in out.iter_mut().enumerate() {
-            *v = b[co] + add.map_or(0.0, |a| a[co * plane + i]);
-        }
+        act::bias_act(Act::None, out, add.map(|a| &a[co * plane..][..plane]), b[co], None);
         for ky in 0..k {
+            let (y_lo, y_hi) = range(ky, op.h, op.oh);
             for kx in 0..k {
+                let (x_lo, x_hi) = range(kx, op.w, op.ow);
                 let src = &col[((co * k + ky) * k + kx) * hw..][..hw];
-                for iy in 0..op.h {
-                    let oy = (iy * op.stride + ky) as isize - op.pad as isize;
-                    if oy < 0 || oy as usize >= op.oh {
-                        continue;
-                    }
-                    for ix in 0..op.w {
-                        let ox = (ix * op.stride + kx) as isize - op.pad as isize;
-                        if ox >= 0 && (ox as usize) < op.ow {
-                            out[oy as usize * op.ow + ox as usize] += src[iy * op.w + ix];
-                        }
+                for iy in y_lo..y_hi {
+                    let row = &mut out[(iy * s + ky - op.pad) * op.ow..][..op.ow];
+                    let src = &src[iy * op.w..][..op.w];
+                    for ix in x_lo..x_hi {
+                        row[ix * s + kx - op.pad] += src[ix];
                     }
                 }
             }
