@@ -71,6 +71,15 @@ def main():
     sched = M.make_scheduler(cfg)
     times, enc = [], []
     with torch.inference_mode():
+        if a.mode == "compile":  # compilation happens on the first call: report its failure as a row
+            try:
+                t0 = time.perf_counter()
+                net.sample(bev, a.samples, a.steps, x_t, z, scheduler=sched)
+                compile_s = time.perf_counter() - t0
+            except Exception as e:  # noqa: BLE001
+                print(json.dumps({"mode": a.mode, "error": f"{type(e).__name__}: {str(e)[:200]}"}))
+                return
+            print(f"torch.compile: first call {compile_s:.1f} s", file=sys.stderr)
         for i in range(a.warmup + a.iters):
             t0 = time.perf_counter()
             net.encode(bev)

@@ -34,40 +34,45 @@ fn tile_cols(op: &Conv2d) -> usize {
     (TILE_FLOATS / kk).clamp(64, 4096).min(op.oh * op.ow)
 }
 
-/// Scratch floats [`conv2d`] needs with `threads` workers.
-pub fn scratch_len(op: &Conv2d, threads: usize) -> usize {
+/// im2col floats of one tile (none for a pointwise conv: the GEMM reads `x` in place).
+fn col_len(op: &Conv2d) -> usize {
     if is_pointwise(op) {
         0
     } else {
-        threads * tile_cols(op) * (op.cin * op.k * op.k + op.cout)
+        tile_cols(op) * op.cin * op.k * op.k
     }
+}
+
+/// Scratch floats [`conv2d`] needs with `threads` workers.
+pub fn scratch_len(op: &Conv2d, threads: usize) -> usize {
+    threads * (col_len(op) + tile_cols(op) * op.cout)
 }
 
 /// `y = act(conv(x, w) + b + residual)`; `x [cin, h, w]`, `w [cout, cin, k, k]`, `y [cout, oh, ow]`.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(op: &Conv2d, x: &[f32], w: &[f32], b: &[f32], residual: Option<&[f32]>, y: &mut [f32], scratch: &mut [f32], threads: usize) {
     let p_all = op.oh * op.ow;
-    if is_pointwise(op) {
-        sgemm(op.cout, p_all, op.cin, View::row_major(w, op.cin), View::row_major(x, p_all), y, p_all, 1, false, threads);
-        y[..op.cout * p_all].par_chunks_mut(p_all).enumerate().for_each(|(co, plane)| {
-            let res = residual.map(|r| &r[co * p_all..(co + 1) * p_all]);
-            act::bias_act(op.act, plane, None, b[co], res);
-        });
-        return;
-    }
     let kk = op.cin * op.k * op.k;
     let tn = tile_cols(op);
     let n_tiles = p_all.div_ceil(tn);
-    let per_thread = tn * (kk + op.cout);
+    let per_thread = col_len(op) + tn * op.cout;
     let out = OutPtr(y.as_mut_ptr());
     assert!(y.len() >= op.cout * p_all && scratch.len() >= threads * per_thread);
+    // Each worker owns every `threads`-th tile of output columns: GEMM into its tile buffer
+    // (single-threaded, on im2col columns or, for a pointwise conv, straight on `x`), then the
+    // fused epilogue into `y` while the tile is in cache.
     scratch[..threads * per_thread].par_chunks_mut(per_thread).enumerate().for_each(|(tid, s)| {
-        let (col, tile_out) = s.split_at_mut(kk * tn);
+        let (col, tile_out) = s.split_at_mut(col_len(op));
         for tile in (tid..n_tiles).step_by(threads) {
             let p0 = tile * tn;
             let n = tn.min(p_all - p0);
-            im2col(op, x, p0, n, &mut col[..kk * n]);
-            sgemm(op.cout, n, kk, View::row_major(w, kk), View::row_major(col, n), tile_out, n, 1, false, 1);
+            let cols = if is_pointwise(op) {
+                View { data: &x[p0..], rs: p_all, cs: 1 }
+            } else {
+                im2col(op, x, p0, n, &mut col[..kk * n]);
+                View::row_major(col, n)
+            };
+            sgemm(op.cout, n, kk, View::row_major(w, kk), cols, tile_out, n, 1, false, 1);
             for co in 0..op.cout {
                 let at = co * p_all + p0;
                 // SAFETY: `at..at + n` are this tile's columns of channel `co`: inside `y` by the
