@@ -5,14 +5,15 @@ use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
 use crate::plan::Plan;
 
-/// One prediction request, already validated.
-#[derive(Clone, Debug)]
-pub struct Request {
+/// One prediction request, already validated; it borrows everything, so making one allocates
+/// nothing.
+#[derive(Clone, Copy, Debug)]
+pub struct Request<'a> {
     /// K: rows of the sample buffer.
     pub samples: usize,
     /// The DDPM coefficients of each step, in order (their count is N).
-    pub coefs: Vec<StepCoefs>,
-    pub noise: Noise,
+    pub coefs: &'a [StepCoefs],
+    pub noise: &'a Noise,
 }
 
 /// Seconds spent per stage.

@@ -30,6 +30,9 @@ pub struct BenchOptions {
     /// of our configurations (eager, and torch.compile when `peer_compile`).
     pub peer: Option<PathBuf>,
     pub peer_compile: bool,
+    /// Only these K get the torch.compile peer (each run compiles afresh, minutes on 2 cores);
+    /// empty: every K.
+    pub peer_compile_samples: Vec<usize>,
 }
 
 /// The PyTorch peer's timing of one configuration.
@@ -140,7 +143,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
                     let mut peer = Vec::new();
                     if let Some(python) = &opts.peer {
                         peer.push(run_peer(python, &weights_file, k, n, opts, "eager"));
-                        if opts.peer_compile {
+                        if opts.peer_compile && (opts.peer_compile_samples.is_empty() || opts.peer_compile_samples.contains(&k)) {
                             peer.push(run_peer(python, &weights_file, k, n, opts, "compile"));
                         }
                     }

@@ -213,7 +213,7 @@ impl Backend for CpuBackend {
         }
         let start = Instant::now();
         let sh = Shared { plan, packed: &self.packed };
-        let ctx = Ctx { rows, row0: 0, samples_per_scene: req.samples, step: None, noise: &req.noise };
+        let ctx = Ctx { rows, row0: 0, samples_per_scene: req.samples, step: None, noise: req.noise };
         self.bufs[plan.bev][..bev.len()].copy_from_slice(bev);
         {
             let mut bufs = Bufs(self.bufs.iter_mut().map(|b| Slot::Mut(b.as_mut_slice())).collect());
@@ -224,7 +224,7 @@ impl Backend for CpuBackend {
         let encoder_s = start.elapsed().as_secs_f64();
 
         let t = plan.waypoints;
-        trajectory::init_sample(&req.noise, rows, t, &mut self.bufs[plan.sample]);
+        trajectory::init_sample(req.noise, rows, t, &mut self.bufs[plan.sample]);
         let per = 2 * t;
         if !req.coefs.is_empty() {
             // Two parts when there are two cores and two rows; part a gets the extra row.
@@ -248,7 +248,7 @@ impl Backend for CpuBackend {
             let [scratch_a, scratch_b] = &mut self.scratch;
             let ctx_a = Ctx { rows: rows_a, ..ctx };
             let ctx_b = Ctx { rows: rows - rows_a, row0: rows_a, ..ctx };
-            let coefs = &req.coefs;
+            let coefs = req.coefs;
             if rows_a == rows {
                 denoise(&sh, Bufs(part_a), scratch_a, eps_a, ctx_a, coefs);
             } else {

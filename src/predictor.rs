@@ -74,6 +74,8 @@ pub struct Predictor {
     pub trained: bool,
     plan: Plan,
     schedule: Schedule,
+    /// The step coefficients of the last valid step count asked for (recomputed when it changes).
+    coefs: (Option<usize>, Vec<crate::model::sampler::StepCoefs>),
     backend: Box<dyn Backend>,
 }
 
@@ -122,7 +124,7 @@ impl Predictor {
                 None => Box::new(CpuBackend::new(&plan, max_samples)),
             },
         };
-        Ok(Predictor { config, trained, plan, schedule, backend })
+        Ok(Predictor { config, trained, plan, schedule, coefs: (None, Vec::new()), backend })
     }
 
     pub fn plan(&self) -> &Plan {
@@ -148,9 +150,11 @@ impl Predictor {
         if let Some(m) = &self.plan.mtp {
             return self.predict_mtp(bev, opts.samples, m.modes);
         }
-        let coefs = self.schedule.coefs(opts.steps)?;
+        if self.coefs.0 != Some(opts.steps) {
+            self.coefs = (Some(opts.steps), self.schedule.coefs(opts.steps)?);
+        }
         opts.noise.check(opts.samples, opts.steps)?;
-        let req = Request { samples: opts.samples, coefs, noise: opts.noise.clone() };
+        let req = Request { samples: opts.samples, coefs: &self.coefs.1, noise: &opts.noise };
         let raw = self.backend.predict(&self.plan, bev, &req)?;
         let t = self.config.waypoints;
         let trajectories = raw.trajectories.chunks(t * 2).map(|s| s.chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect()).collect();
@@ -173,7 +177,7 @@ impl Predictor {
         if samples > modes {
             return Err(Error::arg("samples", format!("the MTP baseline predicts {modes} modes, asked for K = {samples}")));
         }
-        let req = Request { samples: modes, coefs: Vec::new(), noise: Noise::Seeded(0) };
+        let req = Request { samples: modes, coefs: &[], noise: &Noise::Seeded(0) };
         let raw = self.backend.predict(&self.plan, bev, &req)?;
         let logits = raw.mode_logits.as_deref().ok_or_else(|| Error::Gpu("the executor returned no mode logits".into()))?;
         let top = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;

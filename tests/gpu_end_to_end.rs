@@ -187,11 +187,8 @@ fn errors_are_typed_never_panics() {
     let mut b = GpuBackend::with_context(own.clone(), &plan, 1).unwrap();
     own.gpu.device.destroy();
     let _ = own.gpu.device.poll(wgpu::PollType::Poll);
-    let req = topodiffuser::backend::Request {
-        samples: 1,
-        coefs: topodiffuser::model::sampler::Schedule::new(&ModelConfig::compact().schedule).coefs(2).unwrap(),
-        noise: Noise::Seeded(0),
-    };
+    let coefs = topodiffuser::model::sampler::Schedule::new(&ModelConfig::compact().schedule).coefs(2).unwrap();
+    let req = topodiffuser::backend::Request { samples: 1, coefs: &coefs, noise: &Noise::Seeded(0) };
     let bev = vec![0f32; plan.buffer_len(plan.bev, 1)];
     use topodiffuser::backend::Backend;
     let err = b.predict(&plan, &bev, &req).unwrap_err();

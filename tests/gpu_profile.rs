@@ -22,7 +22,8 @@ fn per_kernel_gpu_times() {
     let cfg = ModelConfig::preset(&preset).unwrap();
     let plan = model::build(&cfg, &WeightSource::init(1)).unwrap();
     let bev = topodiffuser::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
-    let req = Request { samples: rows, coefs: Schedule::new(&cfg.schedule).coefs(steps).unwrap(), noise: Noise::Seeded(2) };
+    let coefs = Schedule::new(&cfg.schedule).coefs(steps).unwrap();
+    let req = Request { samples: rows, coefs: &coefs, noise: &Noise::Seeded(2) };
     let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap();
     let mut cpu = CpuBackend::new(&plan, rows);
     // Warm-up, then one timed prediction on each backend.

@@ -99,6 +99,10 @@ struct BenchArgs {
     /// With --peer, also time torch.compile.
     #[arg(long)]
     peer_compile: bool,
+    /// Comma-separated K values that get the torch.compile peer (default: all; each one
+    /// compiles afresh, which takes minutes on a small CPU).
+    #[arg(long)]
+    peer_compile_samples: Option<String>,
 }
 
 #[derive(Args)]
@@ -461,6 +465,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         progress: true,
         peer: a.peer,
         peer_compile: a.peer_compile,
+        peer_compile_samples: a.peer_compile_samples.as_deref().map(|l| parse_list(l, "--peer-compile-samples")).transpose()?.unwrap_or_default(),
     };
     let rows = topodiffuser::bench::run(&opts)?;
     let table = topodiffuser::bench::markdown(&rows);

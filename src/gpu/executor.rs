@@ -962,7 +962,7 @@ impl GpuBackend {
         if self.queries.is_none() {
             return Err(Error::Gpu("profiling needs TIMESTAMP_QUERY".into()));
         }
-        self.write_request(rows, &req.coefs, &req.noise)?;
+        self.write_request(rows, req.coefs, req.noise)?;
         let (device, queue) = self.ctx.gpu.clone_handles();
         queue.write_buffer(&self.bufs[plan.bev], 0, bytemuck::cast_slice(bev));
         let mut list: Vec<(&'static str, usize, &Dispatch, u64)> = Vec::new();
@@ -1066,7 +1066,7 @@ impl Backend for GpuBackend {
             return Err(Error::arg("bev", format!("expected {} values, got {}", plan.buffer_len(plan.bev, rows), bev.len())));
         }
         self.ctx.gpu.check()?;
-        self.write_request(rows, &req.coefs, &req.noise)?;
+        self.write_request(rows, req.coefs, req.noise)?;
         let (device, queue) = self.ctx.gpu.clone_handles();
         queue.write_buffer(&self.bufs[plan.bev], 0, bytemuck::cast_slice(bev));
 
