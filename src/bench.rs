@@ -63,6 +63,8 @@ pub struct BenchRow {
     pub flops: f64,
     /// `flops / p50`.
     pub gflops_per_s: f64,
+    /// The encoder's FLOPs over its median time (the convolutions' achieved rate).
+    pub encoder_gflops_per_s: f64,
     pub dispatches: Option<usize>,
     /// PyTorch on the same weights, K and steps, measured right after this row.
     pub peer: Vec<PeerTiming>,
@@ -94,6 +96,48 @@ fn run_peer(python: &Path, weights: &Path, k: usize, n: usize, opts: &BenchOptio
 /// FLOPs of one prediction with `samples` rows and `steps` steps.
 pub fn prediction_flops(plan: &Plan, samples: usize, steps: usize) -> f64 {
     2.0 * (Plan::macs(&plan.encoder, samples) + steps as u64 * Plan::macs(&plan.step, samples)) as f64
+}
+
+/// This machine's f32 peak in GFLOP/s, measured: every thread of the pool runs independent
+/// AVX-512 FMA chains at once (12 zmm accumulators, enough to cover the FMA latency on two
+/// ports) for ≈ 0.1–0.3 s; peak = threads × FMAs × 16 lanes × 2 FLOP / wall time. `None`
+/// without AVX-512F.
+pub fn fma_peak_gflops() -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return None;
+        }
+        const ITERS: u64 = 4_000_000;
+        // SAFETY: AVX-512F is present (checked above).
+        let run = || unsafe { fma_loop(ITERS) };
+        std::hint::black_box(rayon::broadcast(|_| run())); // warm up the clocks
+        let t = Instant::now();
+        let sums = std::hint::black_box(rayon::broadcast(|_| run()));
+        let secs = t.elapsed().as_secs_f64();
+        Some(sums.len() as f64 * (ITERS * FMA_CHAINS as u64 * 16 * 2) as f64 / secs / 1e9)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        None
+    }
+}
+
+/// Independent accumulators of [`fma_loop`].
+const FMA_CHAINS: usize = 12;
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_loop(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+    let mut acc = [_mm512_set1_ps(1.0); FMA_CHAINS];
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm512_fmadd_ps(*v, a, b);
+        }
+    }
+    acc.iter().map(|v| _mm512_reduce_add_ps(*v)).sum()
 }
 
 /// The `q`-quantile (nearest rank) of `v`.
@@ -162,6 +206,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
                         denoise_p50_s: quantile(&den, 0.5),
                         flops,
                         gflops_per_s: flops / p50 / 1e9,
+                        encoder_gflops_per_s: 2.0 * Plan::macs(&p.plan().encoder, k) as f64 / quantile(&enc, 0.5) / 1e9,
                         dispatches,
                         peer,
                     });
@@ -180,7 +225,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
 /// The rows as a markdown table.
 pub fn markdown(rows: &[BenchRow]) -> String {
     let mut s = String::from(
-        "| backend | preset | K | steps | p50 (ms) | p99 (ms) | max (ms) | encoder p50 (ms) | denoise p50 (ms) | GFLOP / prediction | GFLOP/s | PyTorch eager p50 (ms) | ours / eager | torch.compile p50 (ms) | ours / compile |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| backend | preset | K | steps | p50 (ms) | p99 (ms) | max (ms) | encoder p50 (ms) | denoise p50 (ms) | GFLOP / prediction | GFLOP/s | encoder GFLOP/s | PyTorch eager p50 (ms) | ours / eager | torch.compile p50 (ms) | ours / compile |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let peer = |mode: &str| -> (String, String) {
@@ -191,7 +236,7 @@ pub fn markdown(rows: &[BenchRow]) -> String {
         };
         let ((eager, eager_ratio), (compiled, compiled_ratio)) = (peer("eager"), peer("compile"));
         s += &format!(
-            "| {} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} | {eager} | {eager_ratio} | {compiled} | {compiled_ratio} |\n",
+            "| {} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} | {:.1} | {eager} | {eager_ratio} | {compiled} | {compiled_ratio} |\n",
             r.backend,
             r.preset,
             r.samples,
@@ -202,7 +247,8 @@ pub fn markdown(rows: &[BenchRow]) -> String {
             r.encoder_p50_s * 1e3,
             r.denoise_p50_s * 1e3,
             r.flops / 1e9,
-            r.gflops_per_s
+            r.gflops_per_s,
+            r.encoder_gflops_per_s
         );
     }
     s

@@ -1,6 +1,7 @@
 """Latency-scaling plots from `topodiffuser bench --json` files: p50 against K and against steps,
-one line per backend x preset (PyTorch eager dashed where the run had `--peer`), plus a fitted
-cost model per line printed to stdout (least squares of p50 = a + b·steps, or a + b·K).
+one line per backend x preset (dotted: the denoising loop alone; PyTorch eager dashed where the
+run had `--peer`), plus a fitted cost model per line printed to stdout (least squares of
+p50 = a + b·steps, or a + b·K).
 
 Usage: plot_bench.py OUT_DIR BENCH.json [BENCH.json ...]
 Writes OUT_DIR/latency_vs_samples.png and OUT_DIR/latency_vs_steps.png.
@@ -25,8 +26,11 @@ def series(rows, fixed_key, fixed_val, x_key):
             continue
         name = r["backend"].split(" (")[0]
         if name == "gpu":
-            name = "gpu: " + r["backend"][len("gpu ("):-1].split(",")[0]
+            adapter = r["backend"][len("gpu ("):]
+            name = "gpu: lavapipe (software)" if "llvmpipe" in adapter else "gpu: " + adapter.split(" (")[0]
         out[f"{name}, {r['preset']}"].append((r[x_key], 1e3 * r["p50_s"]))
+        if r.get("denoise_p50_s") == r.get("denoise_p50_s"):  # not NaN (GPU without timestamps)
+            out[f"{name}, {r['preset']}: denoising loop"].append((r[x_key], 1e3 * r["denoise_p50_s"]))
         for p in r.get("peer") or []:
             if p.get("p50_s") is not None:
                 out[f"PyTorch {p['mode']}, {r['preset']}"].append((r[x_key], 1e3 * p["p50_s"]))
@@ -47,7 +51,7 @@ def plot(rows, fixed_key, fixed_vals, x_key, xlabel, path):
     fig, axes = plt.subplots(1, len(fixed_vals), figsize=(6 * len(fixed_vals), 4.2), squeeze=False)
     for ax, fv in zip(axes[0], fixed_vals):
         for label, pts in series(rows, fixed_key, fv, x_key).items():
-            style = "--" if label.startswith("PyTorch") else "-"
+            style = "--" if label.startswith("PyTorch") else ":" if label.endswith("loop") else "-"
             ax.plot([p[0] for p in pts], [p[1] for p in pts], style, marker="o", label=label)
             f = fit(pts)
             if f:

@@ -483,11 +483,15 @@ fn bench(a: BenchArgs) -> Result<()> {
              (latency does not depend on their values); {} warm-up and {} timed predictions per row; quantiles are \
              nearest-rank over the timed ones. FLOPs are 2 × the plan's multiply-accumulates. The PyTorch columns \
              (when `--peer` is given) time `train/model.py` on the same weights, K and steps, right after our row.\n\n\
-             **Real GPU: not measured on a real GPU.** `gpu` rows, if any, ran on the adapter named in the row.\n\n{table}",
+             **Real GPU: not measured on a real GPU.** `gpu` rows, if any, ran on the adapter named in the row.\n\n\
+             f32 peak of this machine: {peak} (`bench::fma_peak_gflops`: every thread runs independent AVX-512 FMA \
+             chains; threads × FMAs × 16 lanes × 2 FLOP / time). `encoder GFLOP/s` is the encoder's FLOPs over its \
+             median time.\n\n{table}",
             std::env::args().skip(2).collect::<Vec<_>>().join(" "),
             rayon::current_num_threads(),
             a.warmup,
-            a.iters
+            a.iters,
+            peak = topodiffuser::bench::fma_peak_gflops().map_or("not measured (no AVX-512F)".to_string(), |g| format!("**{g:.0} GFLOP/s** measured"))
         );
         write_file(p, doc.as_bytes())?;
     }
