@@ -1,6 +1,7 @@
 //! The shipped trained weights against PyTorch on the same weights (train/export_parity.py):
 //! road map, c, first ε̂, final sample and trajectories of real test scenes, with the noise the
-//! fixture carries. Tolerances as for the goldens (tests/common).
+//! fixture carries; and the shipped MTP baseline the same way on both executors. Tolerances as
+//! for the goldens (tests/common), mode probabilities within 1e-5.
 
 mod common;
 
@@ -47,5 +48,45 @@ fn shipped_weights_match_pytorch_on_test_scenes() {
         let got: Vec<f64> = out.trajectories.iter().flatten().flatten().copied().collect();
         let err = got.iter().zip(&want).map(|(a, b)| (a - *b as f64).abs()).fold(0f64, f64::max);
         assert!(err <= TRAJ_M, "scene {i} traj: max error {err:.2e} m");
+    }
+}
+
+/// The shipped MTP baseline against PyTorch (`export_parity.py` on an MTP checkpoint): road map,
+/// c, every mode (ranked by PyTorch's logits) and its probability, on both executors.
+#[test]
+fn shipped_mtp_baseline_matches_pytorch_on_test_scenes() {
+    let fixture = TensorFile::open(root().join("tests/fixtures/trained_parity_mtp.safetensors")).unwrap();
+    let meta = |k: &str| fixture.metadata[k].clone();
+    assert_eq!(meta("head"), "mtp");
+    let weights = root().join("weights").join(meta("weights_file"));
+    let modes: usize = meta("samples").parse().unwrap();
+    let mut backends = vec![BackendChoice::Cpu];
+    if topodiffuser::gpu::test_context().is_some() {
+        backends.push(BackendChoice::Gpu);
+    }
+    for backend in backends {
+        let mut p = Predictor::load(&weights, None, backend, modes).unwrap();
+        assert!(p.trained && p.is_mtp(), "the shipped MTP baseline says it is trained and an MTP head");
+        let what = p.backend_name();
+        for i in 0..meta("n_scenes").parse::<usize>().unwrap() {
+            let t = |name: &str| fixture.f32_any(&format!("{name}_{i}")).unwrap().1;
+            let out = p.predict(&t("bev"), &PredictOptions { samples: modes, ..Default::default() }).unwrap();
+            assert_close(&out.road_map, &t("road_map"), &format!("{what} scene {i} road_map"));
+            assert_close(&out.cond, &t("c"), &format!("{what} scene {i} c"));
+            let (logits, traj) = (t("mtp_logits"), t("traj"));
+            let top = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
+            let sum: f64 = logits.iter().map(|&l| (l as f64 - top).exp()).sum();
+            let mut order: Vec<usize> = (0..modes).collect();
+            order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]));
+            let probs = out.mode_probs.as_ref().expect("mode probabilities");
+            let per = traj.len() / modes;
+            for (rank, &m) in order.iter().enumerate() {
+                let want_p = (logits[m] as f64 - top).exp() / sum;
+                assert!((probs[rank] - want_p).abs() <= 1e-5, "{what} scene {i} mode {m}: p {} vs {want_p}", probs[rank]);
+                let got: Vec<f64> = out.trajectories[rank].iter().flatten().copied().collect();
+                let err = got.iter().zip(&traj[m * per..][..per]).map(|(a, b)| (a - *b as f64).abs()).fold(0f64, f64::max);
+                assert!(err <= TRAJ_M, "{what} scene {i} mode {m}: trajectory error {err:.2e} m");
+            }
+        }
     }
 }

@@ -100,8 +100,10 @@ def main() -> None:
         raise SystemExit(f"error: --steps must be 1..{cfg['schedule']['num_train_timesteps']}")
     x_T_np, z_np = G.sampler_noise(a.noise_seed, N, K, T)
     x_T, z = torch.from_numpy(x_T_np), torch.from_numpy(z_np)
+    if net.is_mtp:
+        K, N = cfg["mtp"]["modes"], 0  # no sampling: the fixture holds every mode
 
-    tensors: dict[str, torch.Tensor] = {"x_T": x_T, "z": z}
+    tensors: dict[str, torch.Tensor] = {} if net.is_mtp else {"x_T": x_T, "z": z}
     ids = []
     for i, (seq, rec) in enumerate(pick_scenes(root, dmeta, a.n_scenes)):
         u8 = D.decode_png(D.png_path(root, seq, "bev", rec["frame"]))
@@ -111,13 +113,22 @@ def main() -> None:
         for c in range(5):
             if c not in channels:
                 bev[c] = 0
-        with torch.inference_mode():
-            x0, trace, sched = G.run_sampler(net, cfg, bev, K, N, x_T, z)
-            traj = M.decode_traj(cfg, x0)
-        ts = trace["timesteps"].to(torch.int64)
-        tensors["timesteps"] = ts
-        out = {"bev": bev, "road_map": trace["road_map"], "c": trace["c"], "eps0": trace["eps0"], "x0_norm": x0,
-               "traj": traj, "gt": torch.tensor(rec["future"], dtype=torch.float32)}
+        gt = torch.tensor(rec["future"], dtype=torch.float32)
+        if net.is_mtp:  # the MTP baseline: one pass, all M modes in the head's order, and their logits
+            with torch.inference_mode():
+                road, c = net.encode(bev)
+                deltas, logits = net.mtp(c)
+                traj = M.decode_traj(cfg, deltas[0])
+            out = {"bev": bev, "road_map": road[0], "c": c[0], "mtp_x0_norm": deltas[0], "mtp_logits": logits[0],
+                   "traj": traj, "gt": gt}
+            trace = {"road_map": road[0], "c": c[0], "formula_max_abs_diff": 0.0}
+        else:
+            with torch.inference_mode():
+                x0, trace, sched = G.run_sampler(net, cfg, bev, K, N, x_T, z)
+                traj = M.decode_traj(cfg, x0)
+            tensors["timesteps"] = trace["timesteps"].to(torch.int64)
+            out = {"bev": bev, "road_map": trace["road_map"], "c": trace["c"], "eps0": trace["eps0"], "x0_norm": x0,
+                   "traj": traj, "gt": gt}
         for k, v in out.items():
             v = v.detach().clone().contiguous()
             if not torch.isfinite(v).all():
@@ -137,6 +148,7 @@ def main() -> None:
         "noise_seed": str(a.noise_seed),
         "scene_ids": json.dumps(ids),
         "modalities": modalities,
+        "head": "mtp" if net.is_mtp else "diffusion",
         "weights_file": wpath.name,
         "weights_sha256": hashlib.sha256(wpath.read_bytes()).hexdigest(),
         "config": wmeta["config"],
@@ -155,8 +167,12 @@ def main() -> None:
     with safe_open(str(outp), "pt") as f:
         for i in range(len(ids)):
             with torch.inference_mode():
-                x0 = net.sample(f.get_tensor(f"bev_{i}"), K, N, f.get_tensor("x_T"), f.get_tensor("z"))
-            assert torch.equal(x0, f.get_tensor(f"x0_norm_{i}")), "reload does not reproduce x0_norm"
+                if net.is_mtp:
+                    deltas = net.mtp(net.encode(f.get_tensor(f"bev_{i}"))[1])[0][0]
+                    assert torch.equal(deltas, f.get_tensor(f"mtp_x0_norm_{i}")), "reload does not reproduce the modes"
+                else:
+                    x0 = net.sample(f.get_tensor(f"bev_{i}"), K, N, f.get_tensor("x_T"), f.get_tensor("z"))
+                    assert torch.equal(x0, f.get_tensor(f"x0_norm_{i}")), "reload does not reproduce x0_norm"
     print(f"wrote {outp} ({outp.stat().st_size} bytes): {len(ids)} scenes {ids}, K {K}, N {N}, weights sha256 "
           f"{meta['weights_sha256'][:16]}…")
 
