@@ -38,7 +38,7 @@ impl Mini {
         self.params.len() - 1
     }
     /// `film`: (table_t param, cond buffer, width); a dummy table when `None`.
-    fn plan(mut self, encoder: Vec<Op>, step: Vec<Op>, finish: Vec<Op>, film: Option<(ParamId, BufId, usize)>, waypoints: usize) -> Plan {
+    fn plan(self, encoder: Vec<Op>, step: Vec<Op>, finish: Vec<Op>, film: Option<(ParamId, BufId, usize)>, waypoints: usize) -> Plan {
         let film = film.map(|(table_t, cond, width)| FilmTables { table_t, cond, width });
         let num_train_timesteps = film.as_ref().map_or(1, |f| self.params[f.table_t].shape[0]);
         Plan {
