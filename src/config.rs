@@ -315,14 +315,14 @@ impl ModelConfig {
         if u.n_groups == 0 || u.down_dims.iter().any(|d| d % u.n_groups != 0) {
             return bad("unet.n_groups", "a divisor of every down_dims width");
         }
-        if u.step_embed_dim < 4 || u.step_embed_dim % 2 != 0 {
+        if u.step_embed_dim < 4 || !u.step_embed_dim.is_multiple_of(2) {
             return bad("unet.step_embed_dim", "an even width >= 4");
         }
         if u.input_dim != 2 {
             return bad("unet.input_dim", "2 (x, y)");
         }
         let levels_down = u.down_dims.len() - 1;
-        if self.waypoints == 0 || self.waypoints % (1 << levels_down) != 0 {
+        if self.waypoints == 0 || !self.waypoints.is_multiple_of(1 << levels_down) {
             return bad("waypoints", "a multiple of 2^(len(down_dims)-1)");
         }
         if self.schedule.beta_schedule != "squaredcos_cap_v2" {

@@ -463,7 +463,7 @@ pub fn scene_metrics<S: AsRef<[[f64; 2]]>>(samples: &[S], gt: &[[f64; 2]], opts:
 /// [`scene_metrics`] with the K samples as one flat slice of `K * gt.len()` waypoints.
 pub fn scene_metrics_flat(flat: &[[f64; 2]], gt: &[[f64; 2]], opts: &MetricOptions) -> Result<SceneMetrics> {
     check_traj("ground_truth", gt)?;
-    if flat.is_empty() || flat.len() % gt.len() != 0 {
+    if flat.is_empty() || !flat.len().is_multiple_of(gt.len()) {
         return Err(Error::arg(
             "predictions",
             format!("{} waypoints is not a positive multiple of the ground truth's {}", flat.len(), gt.len()),
@@ -479,7 +479,7 @@ pub fn samples_from_f32(data: &[f32], waypoints: usize) -> Result<Vec<Vec<[f64; 
         return Err(Error::arg("waypoints", "must be positive"));
     }
     let per = 2 * waypoints;
-    if data.is_empty() || data.len() % per != 0 {
+    if data.is_empty() || !data.len().is_multiple_of(per) {
         return Err(Error::arg("predictions", format!("{} values is not a positive multiple of 2 x {waypoints} waypoints", data.len())));
     }
     Ok(data.chunks(per).map(|s| s.chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect()).collect())
