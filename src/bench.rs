@@ -100,7 +100,7 @@ pub fn prediction_flops(plan: &Plan, samples: usize, steps: usize) -> f64 {
 
 /// This machine's f32 peak in GFLOP/s, measured: every thread of the pool runs independent
 /// AVX-512 FMA chains at once (12 zmm accumulators, enough to cover the FMA latency on two
-/// ports) for ≈ 0.1–0.3 s; peak = threads × FMAs × 16 lanes × 2 FLOP / wall time. `None`
+/// ports) for ≈ 60 ms (3·10⁷ iterations); peak = threads × FMAs × 16 lanes × 2 FLOP / wall time. `None`
 /// without AVX-512F.
 pub fn fma_peak_gflops() -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
@@ -108,7 +108,7 @@ pub fn fma_peak_gflops() -> Option<f64> {
         if !std::arch::is_x86_feature_detected!("avx512f") {
             return None;
         }
-        const ITERS: u64 = 4_000_000;
+        const ITERS: u64 = 30_000_000;
         // SAFETY: AVX-512F is present (checked above).
         let run = || unsafe { fma_loop(ITERS) };
         std::hint::black_box(rayon::broadcast(|_| run())); // warm up the clocks
