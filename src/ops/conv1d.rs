@@ -104,10 +104,44 @@ fn epilogue(op: &Conv1d, inp: &Conv1dInputs, p: &Conv1dParams, out: &[f32], r: u
     }
 }
 
+/// im2col for a "same" convolution (stride 1, `k = 2·pad + 1`, `t_out = t_in = T`), the
+/// U-Net's blocks: each input row is padded once in a small array, and every tap is then a
+/// fixed-size copy of `T` floats (the general loop's per-segment bookkeeping costs as much as
+/// the GEMM at T = 2).
+fn im2col_same<const T: usize>(op: &Conv1d, rows: usize, a: &[f32], b: Option<&[f32]>, col: &mut [f32]) {
+    let (n, k, pad) = (rows * T, op.k, op.pad);
+    let cin = op.cin_a + op.cin_b;
+    let mut xp = [0f32; 32];
+    assert!(T + 2 * pad <= xp.len(), "im2col_same: padded row too long");
+    for r in 0..rows {
+        for ci in 0..cin {
+            let src = if ci < op.cin_a {
+                &a[(r * op.cin_a + ci) * T..][..T]
+            } else {
+                &b.expect("concat input")[(r * op.cin_b + ci - op.cin_a) * T..][..T]
+            };
+            xp[pad..pad + T].copy_from_slice(src);
+            for j in 0..k {
+                col[(ci * k + j) * n + r * T..][..T].copy_from_slice(&xp[j..j + T]);
+            }
+        }
+    }
+}
+
 /// im2col over every row: `col[(ci·k + j), r·t_out + to] = x[r, ci, to·s − pad + j]` (0 outside).
 /// The valid `to` of tap `j` are a range `[lo, hi)` computed once per tap; the segments are only
 /// 2–8 floats long, so they are copied by plain loops rather than `memcpy` calls.
 fn im2col(op: &Conv1d, rows: usize, a: &[f32], b: Option<&[f32]>, col: &mut [f32]) {
+    if op.stride == 1 && op.k == 2 * op.pad + 1 && op.t_in == op.t_out && op.pad <= 8 {
+        match op.t_out {
+            1 => return im2col_same::<1>(op, rows, a, b, col),
+            2 => return im2col_same::<2>(op, rows, a, b, col),
+            4 => return im2col_same::<4>(op, rows, a, b, col),
+            8 => return im2col_same::<8>(op, rows, a, b, col),
+            16 => return im2col_same::<16>(op, rows, a, b, col),
+            _ => {}
+        }
+    }
     let (n, t_out, s, t_in) = (rows * op.t_out, op.t_out, op.stride, op.t_in);
     for j in 0..op.k {
         // to·s + j − pad ∈ [0, t_in)  ⇔  to ∈ [lo, hi)
@@ -194,7 +228,7 @@ mod tests {
     #[test]
     fn both_gemm_paths_match_the_direct_definition() {
         // (cin_a, cin_b, cout, t_in, k, stride, pad, groupnorm+film+residual)
-        let cases = [(6, 0, 40, 8, 3, 1, 1, true), (5, 3, 16, 8, 5, 1, 2, true), (7, 0, 33, 9, 3, 2, 1, false), (4, 0, 8, 3, 1, 1, 0, false)];
+        let cases = [(6, 0, 40, 8, 3, 1, 1, true), (5, 3, 16, 8, 5, 1, 2, true), (7, 0, 33, 9, 3, 2, 1, false), (4, 0, 8, 3, 1, 1, 0, false), (5, 0, 16, 2, 3, 1, 1, true), (3, 2, 8, 4, 1, 1, 0, false)];
         for &(cin_a, cin_b, cout, t_in, k, stride, pad, full) in &cases {
             let t_out = (t_in + 2 * pad - k) / stride + 1;
             let groups = if cout % 8 == 0 { 8 } else { 1 };
