@@ -79,6 +79,11 @@ pub struct Predictor {
     backend: Box<dyn Backend>,
 }
 
+/// `[K, T, 2]` f32 → K trajectories of T waypoints.
+fn waypoints(flat: &[f32], t: usize) -> Vec<Vec<[f64; 2]>> {
+    flat.chunks(t * 2).map(|s| s.chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect()).collect()
+}
+
 /// `[K, 2, T]` → `[K, T, 2]`.
 fn to_rows_last(x: &[f32], rows: usize, t: usize) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
@@ -157,9 +162,8 @@ impl Predictor {
         let req = Request { samples: opts.samples, coefs: &self.coefs.1, noise: &opts.noise };
         let raw = self.backend.predict(&self.plan, bev, &req)?;
         let t = self.config.waypoints;
-        let trajectories = raw.trajectories.chunks(t * 2).map(|s| s.chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect()).collect();
         Ok(Prediction {
-            trajectories,
+            trajectories: waypoints(&raw.trajectories, t),
             sample_norm: to_rows_last(&raw.sample, opts.samples, t),
             first_eps: to_rows_last(&raw.first_eps, opts.samples, t),
             road_map: raw.road_map,
@@ -188,11 +192,9 @@ impl Predictor {
         order.truncate(samples);
         let t = self.config.waypoints;
         let rows = to_rows_last(&raw.sample, modes, t);
+        let all = waypoints(&raw.trajectories, t);
         Ok(Prediction {
-            trajectories: order
-                .iter()
-                .map(|&m| raw.trajectories[m * t * 2..][..t * 2].chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect())
-                .collect(),
+            trajectories: order.iter().map(|&m| all[m].clone()).collect(),
             sample_norm: order.iter().flat_map(|&m| rows[m * t * 2..][..t * 2].iter().copied()).collect(),
             first_eps: Vec::new(),
             road_map: raw.road_map,

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{assert_close, fixture_path, TRAJ_M};
+use common::{assert_close, fixture_path, ranked_modes, TRAJ_M};
 use topodiffuser::config::Modalities;
 use topodiffuser::gpu;
 use topodiffuser::weights::{TensorFile, WeightSource};
@@ -36,13 +36,7 @@ impl Fixture {
     fn ranked(&self) -> Vec<(f64, Vec<f32>, Vec<f32>)> {
         let (logits, x0, traj) = (self.t("mtp_logits"), self.t("mtp_x0_norm"), self.t("traj"));
         let per = x0.len() / logits.len();
-        let top = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
-        let sum: f64 = logits.iter().map(|&l| (l as f64 - top).exp()).sum();
-        let mut modes: Vec<_> = (0..logits.len())
-            .map(|m| ((logits[m] as f64 - top).exp() / sum, x0[m * per..][..per].to_vec(), traj[m * per..][..per].to_vec()))
-            .collect();
-        modes.sort_by(|a, b| b.0.total_cmp(&a.0));
-        modes
+        ranked_modes(&logits).into_iter().map(|(m, p)| (p, x0[m * per..][..per].to_vec(), traj[m * per..][..per].to_vec())).collect()
     }
 }
 

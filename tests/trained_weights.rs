@@ -7,7 +7,7 @@ mod common;
 
 use std::path::PathBuf;
 
-use common::{assert_close, TRAJ_M};
+use common::{assert_close, ranked_modes, TRAJ_M};
 use topodiffuser::weights::TensorFile;
 use topodiffuser::{BackendChoice, Noise, PredictOptions, Predictor};
 
@@ -73,15 +73,10 @@ fn shipped_mtp_baseline_matches_pytorch_on_test_scenes() {
             let out = p.predict(&t("bev"), &PredictOptions { samples: modes, ..Default::default() }).unwrap();
             assert_close(&out.road_map, &t("road_map"), &format!("{what} scene {i} road_map"));
             assert_close(&out.cond, &t("c"), &format!("{what} scene {i} c"));
-            let (logits, traj) = (t("mtp_logits"), t("traj"));
-            let top = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
-            let sum: f64 = logits.iter().map(|&l| (l as f64 - top).exp()).sum();
-            let mut order: Vec<usize> = (0..modes).collect();
-            order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]));
+            let traj = t("traj");
             let probs = out.mode_probs.as_ref().expect("mode probabilities");
             let per = traj.len() / modes;
-            for (rank, &m) in order.iter().enumerate() {
-                let want_p = (logits[m] as f64 - top).exp() / sum;
+            for (rank, (m, want_p)) in ranked_modes(&t("mtp_logits")).into_iter().enumerate() {
                 assert!((probs[rank] - want_p).abs() <= 1e-5, "{what} scene {i} mode {m}: p {} vs {want_p}", probs[rank]);
                 let got: Vec<f64> = out.trajectories[rank].iter().flatten().copied().collect();
                 let err = got.iter().zip(&traj[m * per..][..per]).map(|(a, b)| (a - *b as f64).abs()).fold(0f64, f64::max);

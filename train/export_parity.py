@@ -42,9 +42,6 @@ import dataset as D  # noqa: E402
 import export_goldens as G  # noqa: E402
 import model as M  # noqa: E402
 
-CHANNELS = {"LMH": [0, 1, 2, 3, 4], "LM": [0, 1, 2, 3], "L": [0, 1, 2]}
-
-
 def load_weights(path: Path):
     from safetensors import safe_open
 
@@ -86,7 +83,7 @@ def main() -> None:
     wpath, root = Path(a.weights), Path(a.data)
     net, cfg, wmeta = load_weights(wpath)
     modalities = wmeta.get("modalities", "LMH")
-    channels = CHANNELS[modalities]
+    channels = M.MODALITIES[modalities]
     try:
         dmeta = D.read_meta(root)
     except D.DatasetError as e:

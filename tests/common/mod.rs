@@ -116,3 +116,13 @@ pub fn assert_close(a: &[f32], b: &[f32], what: &str) {
     }
     assert!(worst <= REL, "{what}: element {at}: {} vs {} (relative {worst:.2e} > {REL:.0e})", a[at], b[at]);
 }
+
+/// `(mode index, softmax probability)` of MTP logits, most probable first: the reference ranking
+/// the engine's `Prediction::mode_probs` must reproduce.
+pub fn ranked_modes(logits: &[f32]) -> Vec<(usize, f64)> {
+    let top = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
+    let sum: f64 = logits.iter().map(|&l| (l as f64 - top).exp()).sum();
+    let mut modes: Vec<(usize, f64)> = logits.iter().enumerate().map(|(m, &l)| (m, (l as f64 - top).exp() / sum)).collect();
+    modes.sort_by(|a, b| b.1.total_cmp(&a.1));
+    modes
+}
