@@ -12,7 +12,7 @@ use crate::backend::{Backend, RawPrediction, Request, StageTimes};
 use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
-use crate::ops::{conv1d, conv2d, conv_transpose, linear, skinny_gemm, trajectory};
+use crate::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear, skinny_gemm, trajectory};
 use crate::plan::{Extent, Op, Plan};
 
 /// What an op needs besides buffers: which rows it runs on and the step's data.
@@ -61,7 +61,8 @@ impl<'a> Bufs<'a> {
 /// Read-only state every part shares.
 struct Shared<'a> {
     plan: &'a Plan,
-    /// Per parameter: the Conv1d weights packed for the skinny GEMM, when the CPU runs it.
+    /// Per parameter: the weights packed for the AVX-512 kernels (the encoder's Conv2d for the
+    /// direct kernel, the denoiser's Conv1d for the skinny GEMM), when the CPU runs them.
     packed: &'a [Option<Vec<f32>>],
 }
 
@@ -109,7 +110,7 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
     match op {
         Op::Conv2d(c) => {
             let res = c.residual.map(|r| bufs.get(r));
-            conv2d::conv2d(c, bufs.get(c.input), p(c.weight), p(c.bias), res, y, scratch, threads);
+            conv2d::conv2d(c, bufs.get(c.input), p(c.weight), sh.packed[c.weight].as_deref(), p(c.bias), res, y, scratch, threads);
         }
         Op::ConvTranspose2d(c) => {
             let add = c.add.map(|r| bufs.get(r));
@@ -179,6 +180,13 @@ impl CpuBackend {
         let len = all_ops.map(|op| scratch_len(op, max_rows, threads)).max().unwrap_or(0);
         let step_len = plan.step.iter().map(|op| scratch_len(op, max_rows.div_ceil(2), 1)).max().unwrap_or(0);
         let mut packed = vec![None; plan.params.len()];
+        if conv2d_direct::available() {
+            for op in &plan.encoder {
+                if let Op::Conv2d(c) = op {
+                    packed[c.weight] = Some(conv2d_direct::pack(c, &plan.params[c.weight].data));
+                }
+            }
+        }
         if skinny_gemm::available() {
             for op in &plan.step {
                 if let Op::Conv1d(c) = op {

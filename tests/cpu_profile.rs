@@ -9,7 +9,7 @@
 
 use std::time::Instant;
 
-use topodiffuser::ops::{conv1d, conv2d, conv_transpose, linear, skinny_gemm};
+use topodiffuser::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear, skinny_gemm};
 use topodiffuser::plan::{Op, Plan};
 use topodiffuser::weights::WeightSource;
 use topodiffuser::{model, ModelConfig};
@@ -40,7 +40,8 @@ fn report(title: &str, rows: usize, mut times: Vec<(f64, u64, String)>) {
     let macs: u64 = times.iter().map(|t| t.1).sum();
     println!("\n{title}: {:.2} ms, {:.1} GFLOP/s over {} ops (K = {rows})", total * 1e3, 2.0 * macs as f64 / total / 1e9, times.len());
     times.sort_by(|a, b| b.0.total_cmp(&a.0));
-    for (t, m, d) in times.iter().take(15) {
+    let top: usize = std::env::var("TOP").ok().and_then(|s| s.parse().ok()).unwrap_or(15);
+    for (t, m, d) in times.iter().take(top) {
         println!("  {:8.1} µs {:5.1} %  {:6.1} GFLOP/s  {d}", t * 1e6, 100.0 * t / total, 2.0 * *m as f64 / t / 1e9);
     }
 }
@@ -59,8 +60,14 @@ fn per_op_cpu_times() {
 
     let mut enc = Vec::new();
     for op in &plan.encoder {
+        let packed = match op {
+            Op::Conv2d(c) if conv2d_direct::available() => Some(conv2d_direct::pack(c, p(c.weight))),
+            _ => None,
+        };
         let t = best_of(5, || match op {
-            Op::Conv2d(c) => conv2d::conv2d(c, &x, p(c.weight), p(c.bias), c.residual.map(|_| x.as_slice()), &mut y, &mut scratch, threads),
+            Op::Conv2d(c) => {
+                conv2d::conv2d(c, &x, p(c.weight), packed.as_deref(), p(c.bias), c.residual.map(|_| x.as_slice()), &mut y, &mut scratch, threads)
+            }
             Op::ConvTranspose2d(c) => {
                 conv_transpose::conv_transpose2d(c, &x, p(c.weight), p(c.bias), c.add.map(|_| x.as_slice()), &mut y, &mut scratch, threads)
             }

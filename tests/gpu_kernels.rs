@@ -124,7 +124,7 @@ fn conv2d_case(
     let mut want = vec![0f32; cout * oh * ow];
     let mut scratch = vec![0f32; conv2d::scratch_len(&op, 1)];
     let p = |id: usize| plan.params[id].data.as_slice();
-    conv2d::conv2d(&op, &xv, p(wt), p(b), with_res.then_some(rv.as_slice()), &mut want, &mut scratch, 1);
+    conv2d::conv2d(&op, &xv, p(wt), None, p(b), with_res.then_some(rv.as_slice()), &mut want, &mut scratch, 1);
     let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, 1).unwrap();
     let stages = Stages { encoder: true, init: false, finish: false };
     let got = gpu.run_stages(&plan, &[(x, &xv), (r, &rv)], stages, 1, &[], &Noise::Seeded(0), &[y]).unwrap();

@@ -11,7 +11,7 @@ const TILE_FLOATS: usize = 128 * 1024;
 
 /// A raw output pointer shared by threads that write disjoint elements.
 #[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
+pub(super) struct OutPtr(pub(super) *mut f32);
 // SAFETY: every user writes a disjoint set of indices (its own tiles' columns).
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
@@ -20,7 +20,7 @@ impl OutPtr {
     /// # Safety
     /// `at..at + len` must be in bounds, and no other thread may access it while the slice lives.
     #[allow(clippy::mut_from_ref)]
-    unsafe fn slice(&self, at: usize, len: usize) -> &mut [f32] {
+    pub(super) unsafe fn slice(&self, at: usize, len: usize) -> &mut [f32] {
         unsafe { std::slice::from_raw_parts_mut(self.0.add(at), len) }
     }
 }
@@ -43,14 +43,31 @@ fn col_len(op: &Conv2d) -> usize {
     }
 }
 
-/// Scratch floats [`conv2d`] needs with `threads` workers.
+/// Scratch floats [`conv2d`] needs with `threads` workers (either path).
 pub fn scratch_len(op: &Conv2d, threads: usize) -> usize {
-    threads * (col_len(op) + tile_cols(op) * op.cout)
+    (threads * (col_len(op) + tile_cols(op) * op.cout)).max(super::conv2d_direct::scratch_len(op, threads))
 }
 
 /// `y = act(conv(x, w) + b + residual)`; `x [cin, h, w]`, `w [cout, cin, k, k]`, `y [cout, oh, ow]`.
+///
+/// With `packed` (the weights [`super::conv2d_direct::pack`]ed, given only where
+/// [`super::conv2d_direct::available`]) it runs the direct AVX-512 kernel; otherwise im2col tiles
+/// and the `gemm` crate.
 #[allow(clippy::too_many_arguments)]
-pub fn conv2d(op: &Conv2d, x: &[f32], w: &[f32], b: &[f32], residual: Option<&[f32]>, y: &mut [f32], scratch: &mut [f32], threads: usize) {
+pub fn conv2d(
+    op: &Conv2d,
+    x: &[f32],
+    w: &[f32],
+    packed: Option<&[f32]>,
+    b: &[f32],
+    residual: Option<&[f32]>,
+    y: &mut [f32],
+    scratch: &mut [f32],
+    threads: usize,
+) {
+    if let (Some(packed), Some(_)) = (packed, super::conv2d_direct::route(op)) {
+        return super::conv2d_direct::conv2d(op, x, packed, b, residual, y, scratch, threads);
+    }
     let p_all = op.oh * op.ow;
     let kk = op.cin * op.k * op.k;
     let tn = tile_cols(op);
@@ -86,7 +103,7 @@ pub fn conv2d(op: &Conv2d, x: &[f32], w: &[f32], b: &[f32], residual: Option<&[f
 
 /// Columns `p0..p0 + n` of the im2col matrix `[cin·k·k, oh·ow]`, row-major with row length `n`.
 /// Walks the tile one output-row segment at a time, so stride-1 rows are slice copies.
-fn im2col(op: &Conv2d, x: &[f32], p0: usize, n: usize, col: &mut [f32]) {
+pub(super) fn im2col(op: &Conv2d, x: &[f32], p0: usize, n: usize, col: &mut [f32]) {
     let (k, s, pad) = (op.k, op.stride, op.pad);
     for ci in 0..op.cin {
         let plane = &x[ci * op.h * op.w..(ci + 1) * op.h * op.w];
@@ -162,6 +179,7 @@ pub fn reference(op: &Conv2d, x: &[f32], w: &[f32], b: &[f32], residual: Option<
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ops::conv2d_direct;
     use crate::plan::Act;
     use crate::rng::init_normals;
 
@@ -175,13 +193,20 @@ mod tests {
         let b = init_normals(3, "b", cout);
         let r = with_res.then(|| init_normals(4, "r", cout * oh * ow));
         let want = reference(&op, &x, &wt, &b, r.as_deref());
-        for threads in [1, 2] {
-            let mut y = vec![f32::NAN; cout * oh * ow];
-            let mut s = vec![0f32; scratch_len(&op, threads)];
-            conv2d(&op, &x, &wt, &b, r.as_deref(), &mut y, &mut s, threads);
-            let max_err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-            // f32 GEMM accumulation against an f64 reference over ≤ 9·cin terms of unit size.
-            assert!(max_err < 1e-4, "k{k} s{stride} {cin}->{cout} {h}x{w} threads {threads}: max err {max_err}");
+        let packed = conv2d_direct::available().then(|| conv2d_direct::pack(&op, &wt));
+        for (path, packed) in [("im2col + gemm", None), ("direct", packed.as_deref())] {
+            if path == "direct" && packed.is_none() {
+                eprintln!("no AVX-512F: the direct conv2d path is not tested on this CPU");
+                continue;
+            }
+            for threads in [1, 2] {
+                let mut y = vec![f32::NAN; cout * oh * ow];
+                let mut s = vec![0f32; scratch_len(&op, threads)];
+                conv2d(&op, &x, &wt, packed, &b, r.as_deref(), &mut y, &mut s, threads);
+                let max_err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                // f32 accumulation against an f64 reference over ≤ 9·cin terms of unit size.
+                assert!(max_err < 1e-4, "{path}: k{k} s{stride} {cin}->{cout} {h}x{w} threads {threads}: max err {max_err}");
+            }
         }
     }
 
@@ -192,7 +217,17 @@ mod tests {
         case(5, 3, 11, 5, 1, 2, Act::None, false);
         case(6, 7, 5, 13, 1, 1, Act::Relu, true);
         case(1, 8, 6, 10, 3, 2, Act::Sigmoid, false);
-        // Enough columns for several tiles per thread.
+        // Enough columns for several tiles (and direct chunks) per thread.
         case(40, 9, 33, 71, 3, 1, Act::Relu, true);
+        // Every register-block height (cout mod 12), stride-2 tiles longer than a chunk, and
+        // the activations the direct kernel applies after its store.
+        case(7, 25, 19, 23, 3, 1, Act::None, true);
+        case(3, 13, 8, 8, 3, 1, Act::Mish, false);
+        case(2, 30, 70, 90, 3, 2, Act::Relu, true);
+        case(9, 14, 40, 60, 1, 2, Act::Sigmoid, false);
+        case(33, 23, 17, 19, 1, 1, Act::Relu, true);
+        // Stride 2 over several polyphase bands per thread (odd sizes: zero-filled phases).
+        case(64, 13, 99, 41, 3, 2, Act::Relu, true);
+        case(300, 5, 99, 41, 1, 2, Act::None, true);
     }
 }
