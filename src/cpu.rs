@@ -12,6 +12,7 @@ use crate::backend::{Backend, RawPrediction, Request, StageTimes};
 use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
+use crate::cpu_arena::{self, Placement};
 use crate::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear, skinny_gemm, trajectory};
 use crate::plan::{Extent, Op, Plan};
 
@@ -27,34 +28,61 @@ struct Ctx<'a> {
     noise: &'a Noise,
 }
 
-/// One thread's view of the arena: per buffer, its rows of this part (mutable), a read-only
-/// buffer shared by all parts, or nothing while an op holds it as its output.
+/// One thread's view of the buffers: per buffer, its rows of this part (mutable), a read-only
+/// buffer shared by all parts, nothing while an op holds it as its output, or a place in the
+/// encoder's arena ([`crate::cpu_arena`]).
 enum Slot<'a> {
     Mut(&'a mut [f32]),
     Shared(&'a [f32]),
     Taken,
+    /// `(offset, len)` in the encoder arena.
+    Arena(usize, usize),
 }
 
-struct Bufs<'a>(Vec<Slot<'a>>);
+struct Bufs<'a> {
+    slots: Vec<Slot<'a>>,
+    /// The encoder arena, borrowed mutably for `'a`; slices of it are made per op.
+    arena: *mut f32,
+    _arena: std::marker::PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: `arena` stands for the `&'a mut [f32]` it was made from (a unique borrow, which is
+// Send); the slots are references.
+unsafe impl Send for Bufs<'_> {}
 
 impl<'a> Bufs<'a> {
+    fn new(slots: Vec<Slot<'a>>, arena: &'a mut [f32]) -> Self {
+        Bufs { slots, arena: arena.as_mut_ptr(), _arena: std::marker::PhantomData }
+    }
+
     fn get(&self, id: usize) -> &[f32] {
-        match &self.0[id] {
+        match &self.slots[id] {
             Slot::Mut(s) => s,
             Slot::Shared(s) => s,
             Slot::Taken => unreachable!("an op reads its own output buffer {id}"),
+            // SAFETY: the placement keeps `offset..offset + len` inside the arena, and apart from
+            // the output of the op now reading it (the op's inputs and output are alive together).
+            &Slot::Arena(at, len) => unsafe { std::slice::from_raw_parts(self.arena.add(at), len) },
         }
     }
 
     fn take(&mut self, id: usize) -> &'a mut [f32] {
-        match std::mem::replace(&mut self.0[id], Slot::Taken) {
+        match std::mem::replace(&mut self.slots[id], Slot::Taken) {
             Slot::Mut(s) => s,
+            Slot::Arena(at, len) => {
+                self.slots[id] = Slot::Arena(at, len);
+                // SAFETY: as in `get`: no buffer alive during this op overlaps the output, and
+                // the slice is handed back through `put` when the op ends.
+                unsafe { std::slice::from_raw_parts_mut(self.arena.add(at), len) }
+            }
             _ => unreachable!("buffer {id} is not writable in this part (the plan writes a shared buffer)"),
         }
     }
 
     fn put(&mut self, id: usize, s: &'a mut [f32]) {
-        self.0[id] = Slot::Mut(s);
+        if !matches!(self.slots[id], Slot::Arena(..)) {
+            self.slots[id] = Slot::Mut(s);
+        }
     }
 }
 
@@ -67,7 +95,11 @@ struct Shared<'a> {
 }
 
 pub struct CpuBackend {
+    /// Per buffer its memory, empty for the feature maps placed in `arena`.
     bufs: Vec<Vec<f32>>,
+    /// The encoder's intermediate feature maps, placed by lifetime ([`crate::cpu_arena`]).
+    arena: Vec<f32>,
+    placement: Placement,
     /// One scratch arena per denoising part (the first also serves the encoder).
     scratch: [Vec<f32>; 2],
     /// ε̂ of the first step, `[max_rows, 2, T]`.
@@ -88,24 +120,11 @@ fn scratch_len(op: &Op, rows: usize, threads: usize) -> usize {
     }
 }
 
-/// The buffer an op writes.
-fn output(op: &Op) -> usize {
-    match op {
-        Op::Conv2d(c) => c.output,
-        Op::ConvTranspose2d(c) => c.output,
-        Op::Linear(l) => l.output,
-        Op::Conv1d(c) => c.output,
-        Op::ConvTranspose1d(c) => c.output,
-        Op::DdpmStep(d) => d.sample,
-        Op::Decode(d) => d.output,
-    }
-}
-
 /// Runs one op of a part; `threads` is what the op itself may use.
 fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, threads: usize) {
     let plan = sh.plan;
     let p = |id: usize| plan.params[id].data.as_slice();
-    let out = output(op);
+    let out = op.output();
     let y = bufs.take(out);
     match op {
         Op::Conv2d(c) => {
@@ -173,9 +192,13 @@ impl CpuBackend {
         let threads = rayon::current_num_threads().max(1);
         for op in &plan.step {
             // The row split hands each part only its rows of the per-row buffers.
-            assert_eq!(plan.buffers[output(op)].extent, Extent::PerRow, "step op {} writes a fixed buffer", op.kind());
+            assert_eq!(plan.buffers[op.output()].extent, Extent::PerRow, "step op {} writes a fixed buffer", op.kind());
         }
-        let bufs = (0..plan.buffers.len()).map(|i| vec![0f32; plan.buffer_len(i, max_rows)]).collect();
+        let placement = cpu_arena::place_encoder(plan);
+        let bufs = (0..plan.buffers.len())
+            .map(|i| if placement.offsets[i].is_some() { Vec::new() } else { vec![0f32; plan.buffer_len(i, max_rows)] })
+            .collect();
+        let arena = vec![0f32; placement.len];
         let all_ops = plan.encoder.iter().chain(&plan.step).chain(&plan.finish);
         let len = all_ops.map(|op| scratch_len(op, max_rows, threads)).max().unwrap_or(0);
         let step_len = plan.step.iter().map(|op| scratch_len(op, max_rows.div_ceil(2), 1)).max().unwrap_or(0);
@@ -196,13 +219,19 @@ impl CpuBackend {
             }
         }
         let first_eps = vec![0f32; max_rows * 2 * plan.waypoints];
-        CpuBackend { bufs, scratch: [vec![0f32; len], vec![0f32; step_len]], first_eps, packed, max_rows, threads }
+        CpuBackend { bufs, arena, placement, scratch: [vec![0f32; len], vec![0f32; step_len]], first_eps, packed, max_rows, threads }
     }
+}
 
-    /// The contents of buffer `id` (for debugging and tests).
-    pub fn buffer(&self, id: usize) -> &[f32] {
-        &self.bufs[id]
-    }
+/// Every buffer's slot for a pass that runs on all rows (the encoder and `finish`).
+fn whole<'a>(plan: &Plan, bufs: &'a mut [Vec<f32>], placement: &Placement, arena: &'a mut [f32]) -> Bufs<'a> {
+    let slots = (bufs.iter_mut().zip(&placement.offsets).enumerate())
+        .map(|(id, (b, at))| match at {
+            Some(at) => Slot::Arena(*at, plan.buffers[id].len),
+            None => Slot::Mut(b.as_mut_slice()),
+        })
+        .collect();
+    Bufs::new(slots, arena)
 }
 
 impl Backend for CpuBackend {
@@ -224,7 +253,7 @@ impl Backend for CpuBackend {
         let ctx = Ctx { rows, row0: 0, samples_per_scene: req.samples, step: None, noise: req.noise };
         self.bufs[plan.bev][..bev.len()].copy_from_slice(bev);
         {
-            let mut bufs = Bufs(self.bufs.iter_mut().map(|b| Slot::Mut(b.as_mut_slice())).collect());
+            let mut bufs = whole(plan, &mut self.bufs, &self.placement, &mut self.arena);
             for op in &plan.encoder {
                 run(&sh, op, &mut bufs, &mut self.scratch[0], &ctx, self.threads);
             }
@@ -258,16 +287,16 @@ impl Backend for CpuBackend {
             let ctx_b = Ctx { rows: rows - rows_a, row0: rows_a, ..ctx };
             let coefs = req.coefs;
             if rows_a == rows {
-                denoise(&sh, Bufs(part_a), scratch_a, eps_a, ctx_a, coefs);
+                denoise(&sh, Bufs::new(part_a, &mut []), scratch_a, eps_a, ctx_a, coefs);
             } else {
                 rayon::join(
-                    || denoise(&sh, Bufs(part_a), scratch_a, eps_a, ctx_a, coefs),
-                    || denoise(&sh, Bufs(part_b), scratch_b, eps_b, ctx_b, coefs),
+                    || denoise(&sh, Bufs::new(part_a, &mut []), scratch_a, eps_a, ctx_a, coefs),
+                    || denoise(&sh, Bufs::new(part_b, &mut []), scratch_b, eps_b, ctx_b, coefs),
                 );
             }
         }
         {
-            let mut bufs = Bufs(self.bufs.iter_mut().map(|b| Slot::Mut(b.as_mut_slice())).collect());
+            let mut bufs = whole(plan, &mut self.bufs, &self.placement, &mut self.arena);
             for op in &plan.finish {
                 run(&sh, op, &mut bufs, &mut self.scratch[0], &ctx, self.threads);
             }

@@ -241,6 +241,22 @@ impl Plan {
         }
     }
 
+    /// The buffers `op` reads (its output too, when it updates it in place).
+    pub fn reads(&self, op: &Op) -> Vec<BufId> {
+        match op {
+            Op::Conv2d(c) => [Some(c.input), c.residual].into_iter().flatten().collect(),
+            Op::ConvTranspose2d(c) => [Some(c.input), c.add].into_iter().flatten().collect(),
+            Op::Linear(l) => vec![l.input],
+            Op::Conv1d(c) => {
+                let film = c.film.and(self.film.as_ref()).map(|f| f.cond);
+                [Some(c.input), c.input_b, c.residual, film].into_iter().flatten().collect()
+            }
+            Op::ConvTranspose1d(c) => vec![c.input],
+            Op::DdpmStep(d) => vec![d.sample, d.eps],
+            Op::Decode(d) => vec![d.sample],
+        }
+    }
+
     /// Multiply-accumulate count of one pass over `ops` with `rows` denoiser rows.
     pub fn macs(ops: &[Op], rows: usize) -> u64 {
         ops.iter().map(|op| op.macs(rows)).sum()
@@ -248,6 +264,19 @@ impl Plan {
 }
 
 impl Op {
+    /// The buffer the op writes.
+    pub fn output(&self) -> BufId {
+        match self {
+            Op::Conv2d(c) => c.output,
+            Op::ConvTranspose2d(c) => c.output,
+            Op::Linear(l) => l.output,
+            Op::Conv1d(c) => c.output,
+            Op::ConvTranspose1d(c) => c.output,
+            Op::DdpmStep(d) => d.sample,
+            Op::Decode(d) => d.output,
+        }
+    }
+
     /// Multiply-accumulates of the op (FLOPs = 2 × MACs), for benchmarks.
     pub fn macs(&self, rows: usize) -> u64 {
         let m = |v: &[usize]| v.iter().map(|&x| x as u64).product::<u64>();

@@ -318,14 +318,15 @@ unsafe fn chunk(
     for (i, m) in block_masks.iter_mut().take(blocks).enumerate() {
         g.masks(op, q0 + i * NR, m);
     }
-    if prefetch {
-        prefetch_next(op, x, &g, q1, q1 - q0, residual, out);
-    }
+    let next = Prefetch::new(op, x, &g, q1, q1 - q0, residual, out);
+    let (calls, lines) = (blocks * op.cout.div_ceil(MR), if prefetch { next.len() } else { 0 });
     let relu = op.act == Act::Relu;
     for (blk, co0) in (0..op.cout).step_by(MR).enumerate() {
         let w = &packed[blk * kk * MR..][..kk * MR];
         let rows = (op.cout - co0).min(MR);
         for (i, m) in block_masks.iter().take(blocks).enumerate() {
+            let call = blk * blocks + i;
+            next.issue(call * lines / calls..(call + 1) * lines / calls);
             let q = q0 + i * NR;
             let k = Kernel { x, g, cin: op.cin, y_plane, q, masks: m, w: w.as_ptr(), b: &b[co0..], co0, residual, out, relu, tail: tail_mask(q1 - q) };
             // SAFETY: forwarded from this function's contract.
@@ -356,30 +357,59 @@ unsafe fn chunk(
     }
 }
 
-/// Asks for the cache lines the chunk of `n` pixels at `q` will read first (the inputs past
-/// what this chunk's taps reach, the residual) and write, while this chunk computes: the kernel
-/// reads `cin · taps` short runs per block, more streams than the hardware prefetchers follow,
-/// so without this every block waits on memory.
-fn prefetch_next(op: &Conv2d, x: *const f32, g: &Geometry, q: usize, n: usize, residual: Option<&[f32]>, out: super::conv2d::OutPtr) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+/// The cache lines the chunk of `n` pixels at `q` will read first (the inputs past what the
+/// current chunk's taps reach, and the residual) and write: the kernel reads `cin · taps` short
+/// runs per block, more streams than the hardware prefetchers follow, so without asking for them
+/// ahead every block waits on memory. Issued a slice at a time between kernel calls (all at once,
+/// they stalled on the fill buffers).
+struct Prefetch {
+    x: *const f32,
+    x_plane: usize,
+    out: *const f32,
+    residual: Option<*const f32>,
+    y_plane: usize,
+    /// Lines per channel.
+    lines: usize,
+    cin: usize,
+    cout: usize,
+}
+
+impl Prefetch {
+    fn new(op: &Conv2d, x: *const f32, g: &Geometry, q: usize, n: usize, residual: Option<&[f32]>, out: super::conv2d::OutPtr) -> Self {
         let reach = g.offset[..g.taps].iter().copied().max().unwrap_or(0);
-        let lines = |base: *const f32| {
-            for i in (0..n).step_by(16) {
-                // SAFETY: a prefetch is a hint; it never faults, whatever the address.
-                unsafe { _mm_prefetch::<_MM_HINT_T1>(base.wrapping_add(i) as *const i8) };
-            }
-        };
-        for ci in 0..op.cin {
-            lines(x.wrapping_add(ci * g.x_plane + q).wrapping_offset(reach));
-        }
         let y_plane = op.oh * op.ow;
-        for co in 0..op.cout {
-            lines(out.0.wrapping_add(co * y_plane + q));
-            if let Some(r) = residual {
-                lines(r.as_ptr().wrapping_add(co * y_plane + q));
-            }
+        Prefetch {
+            x: x.wrapping_add(q).wrapping_offset(reach),
+            x_plane: g.x_plane,
+            out: out.0.wrapping_add(q),
+            residual: residual.map(|r| r.as_ptr().wrapping_add(q)),
+            y_plane,
+            lines: n.div_ceil(16),
+            cin: op.cin,
+            cout: op.cout,
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.lines * (self.cin + self.cout * (1 + self.residual.is_some() as usize))
+    }
+
+    /// Lines `range` of [`Prefetch::len`].
+    fn issue(&self, range: std::ops::Range<usize>) {
+        for i in range {
+            let (c, l) = (i / self.lines, 16 * (i % self.lines));
+            let at = if c < self.cin {
+                self.x.wrapping_add(c * self.x_plane + l)
+            } else if c < self.cin + self.cout {
+                self.out.wrapping_add((c - self.cin) * self.y_plane + l)
+            } else {
+                self.residual.unwrap_or(self.out).wrapping_add((c - self.cin - self.cout) * self.y_plane + l)
+            };
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: a prefetch is a hint; it never faults, whatever the address.
+            unsafe {
+                std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(at as *const i8)
+            };
         }
     }
 }
