@@ -4,8 +4,10 @@
 //!
 //! `PRESET=paper ROWS=5 cargo test --release --test cpu_profile -- --ignored --nocapture`
 //!
-//! Warm repetitions keep an op's weights in cache, so the step ops read faster here than inside a
-//! real step, where the ≈ 9 MB of denoiser weights stream through once per step.
+//! Warm repetitions keep an op's weights and input in cache, so ops run faster here than inside
+//! a real prediction: the denoiser's ≈ 9 MB of weights stream through once per step there, and
+//! each encoder op reads an input the previous op left in L3 or memory (≈ 1.3–1.5× the warm time
+//! for the paper encoder; docs/PERFORMANCE.md). `TOP=N` prints N ops per table (default 15).
 
 use std::time::Instant;
 
