@@ -110,8 +110,8 @@ mod tests {
                     }
                 }
             }
-            // Every op's output is placed apart from what it reads, and nothing the denoiser or
-            // the caller sees is in the arena.
+            // No op reads its own output (so the pairwise check above covers each op's inputs
+            // against its output), and nothing the denoiser or the caller sees is in the arena.
             for op in &plan.encoder {
                 for r in plan.reads(op) {
                     assert!(r != op.output());
@@ -121,7 +121,12 @@ mod tests {
                 assert!(pl.offsets[id].is_none(), "{preset}: {} is in the arena", plan.buffers[id].name);
             }
             let own: usize = placed.iter().map(|&id| plan.buffers[id].len).sum();
-            println!("{preset}: {} feature maps, {:.1} MB apart, {:.1} MB in the arena", placed.len(), own as f64 * 4e-6, pl.len as f64 * 4e-6);
+            println!(
+                "{preset}: {} feature maps, {:.1} MB apart, {:.1} MB in the arena",
+                placed.len(),
+                own as f64 * 4e-6,
+                pl.len as f64 * 4e-6
+            );
             assert!(pl.len < own, "{preset}: the arena saves nothing");
             assert!(placed.len() > plan.encoder.len() / 2, "{preset}: only {} feature maps placed", placed.len());
         }

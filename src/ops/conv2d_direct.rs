@@ -19,6 +19,11 @@
 //!
 //! Weights are packed as `[⌈cout/MR⌉][cin·k·k][MR]` (zero-padded), so the broadcasts of one
 //! reduction step are adjacent and a block's weights are one stream.
+//!
+//! Inside a prediction each op's input comes from L3 or memory, and a block reads `cin · taps`
+//! short runs, more streams than the hardware prefetchers follow: each chunk asks for the next
+//! chunk's lines in slices between its kernel calls ([`Prefetch`]); that took the paper encoder
+//! from 140–157 to 107–113 ms in one A/B run (docs/PERFORMANCE.md).
 
 use crate::plan::{Act, Conv2d};
 
@@ -230,7 +235,16 @@ unsafe fn even_lanes(src: &[f32], dst: &mut [f32]) {
 /// # Panics
 /// If a slice is too short, `op` has no route, or [`available`] is false.
 #[allow(clippy::too_many_arguments)]
-pub fn conv2d(op: &Conv2d, x: &[f32], packed: &[f32], b: &[f32], residual: Option<&[f32]>, y: &mut [f32], scratch: &mut [f32], threads: usize) {
+pub fn conv2d(
+    op: &Conv2d,
+    x: &[f32],
+    packed: &[f32],
+    b: &[f32],
+    residual: Option<&[f32]>,
+    y: &mut [f32],
+    scratch: &mut [f32],
+    threads: usize,
+) {
     let p_all = op.oh * op.ow;
     let threads = threads.max(1);
     assert!(available(), "direct conv2d needs AVX-512F");
@@ -296,8 +310,9 @@ fn tail_mask(n: usize) -> u32 {
 ///
 /// # Safety
 /// AVX-512F must be present; every lane the masks enable reads inside the allocation `x`
-/// points into (`op.cin` channels of `g.x_plane` floats laid out as `g` says); `out` has `op.cout` channels of `op.oh·op.ow` floats, and no other thread touches
-/// outputs `q0..q1` of any channel.
+/// points into (`op.cin` channels of `g.x_plane` floats laid out as `g` says); `out` has
+/// `op.cout` channels of `op.oh·op.ow` floats, and no other thread touches outputs `q0..q1` of
+/// any channel.
 #[allow(clippy::too_many_arguments)]
 unsafe fn chunk(
     op: &Conv2d,
@@ -328,7 +343,21 @@ unsafe fn chunk(
             let call = blk * blocks + i;
             next.issue(call * lines / calls..(call + 1) * lines / calls);
             let q = q0 + i * NR;
-            let k = Kernel { x, g, cin: op.cin, y_plane, q, masks: m, w: w.as_ptr(), b: &b[co0..], co0, residual, out, relu, tail: tail_mask(q1 - q) };
+            let k = Kernel {
+                x,
+                g,
+                cin: op.cin,
+                y_plane,
+                q,
+                masks: m,
+                w: w.as_ptr(),
+                b: &b[co0..],
+                co0,
+                residual,
+                out,
+                relu,
+                tail: tail_mask(q1 - q),
+            };
             // SAFETY: forwarded from this function's contract.
             unsafe {
                 match rows {
@@ -448,7 +477,8 @@ impl Kernel<'_> {
                 if m != 0 {
                     let src = xc.wrapping_offset(g.offset[t]);
                     // SAFETY: the masks enable only lanes that read inside `x` (the caller's contract).
-                    let (v0, v1) = unsafe { (_mm512_maskz_loadu_ps(m as u16, src), _mm512_maskz_loadu_ps((m >> 16) as u16, src.wrapping_add(16))) };
+                    let (v0, v1) =
+                        unsafe { (_mm512_maskz_loadu_ps(m as u16, src), _mm512_maskz_loadu_ps((m >> 16) as u16, src.wrapping_add(16))) };
                     for (r, a) in acc.iter_mut().enumerate() {
                         // SAFETY: `wp` walks the block's `cin·taps·MR` packed weights.
                         let wv = _mm512_set1_ps(unsafe { *wp.add(r) });
