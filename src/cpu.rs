@@ -1,11 +1,15 @@
 //! The CPU executor: runs a [`Plan`] over an arena allocated once, for up to `max_rows` rows.
 //!
-//! Threads: the encoder's ops split their own work (tiles of output pixels) over the cores.
-//! The denoising loop is split once per prediction instead: its ops are row-independent (every
+//! Threads: the encoder's ops split their own work (output pixels) over the cores. The
+//! denoising loop is split once per prediction instead: its ops are row-independent (every
 //! denoiser row is its own sample), so each core runs all N steps on its share of the K rows,
-//! with no synchronisation inside the loop. Per-op splitting was tried first and lost: the
-//! denoiser's ops take 10–80 µs, comparable to waking a sleeping worker thread.
+//! with no synchronisation inside the loop. Per-op splitting through rayon was tried first and
+//! lost: the denoiser's ops take 10–80 µs, comparable to waking a sleeping worker thread. With
+//! at most [`TEAM_MAX_ROWS`] rows (one core would idle, or both would stream all the weights for
+//! one or two rows) the two cores instead run the loop as a team that splits each Conv1d's
+//! output channels and meets at a spinning barrier after every op ([`denoise_team`]).
 
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use crate::backend::{Backend, RawPrediction, Request, StageTimes};
@@ -14,7 +18,7 @@ use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
 use crate::cpu_arena::{self, Placement};
 use crate::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear, skinny_gemm, trajectory};
-use crate::plan::{Extent, Op, Plan};
+use crate::plan::{Conv1d, Extent, Op, Plan};
 
 /// What an op needs besides buffers: which rows it runs on and the step's data.
 #[derive(Clone, Copy)]
@@ -37,7 +41,13 @@ enum Slot<'a> {
     Taken,
     /// `(offset, len)` in the encoder arena.
     Arena(usize, usize),
+    /// A buffer the two members of a denoising team share ([`denoise_team`]).
+    Raw(*mut f32, usize),
 }
+
+// SAFETY: the references are Send; a `Raw` pointer is shared by the two members of a denoising
+// team, whose accesses the team's barrier orders ([`denoise_team`]).
+unsafe impl Send for Slot<'_> {}
 
 struct Bufs<'a> {
     slots: Vec<Slot<'a>>,
@@ -63,6 +73,9 @@ impl<'a> Bufs<'a> {
             // SAFETY: the placement keeps `offset..offset + len` inside the arena, and apart from
             // the output of the op now reading it (the op's inputs and output are alive together).
             &Slot::Arena(at, len) => unsafe { std::slice::from_raw_parts(self.arena.add(at), len) },
+            // SAFETY: a team member reads a buffer only while no op writes it (ops are separated
+            // by the team's barrier, and within an op the members write only its output).
+            &Slot::Raw(ptr, len) => unsafe { std::slice::from_raw_parts(ptr, len) },
         }
     }
 
@@ -75,12 +88,17 @@ impl<'a> Bufs<'a> {
                 // the slice is handed back through `put` when the op ends.
                 unsafe { std::slice::from_raw_parts_mut(self.arena.add(at), len) }
             }
+            Slot::Raw(ptr, len) => {
+                self.slots[id] = Slot::Raw(ptr, len);
+                // SAFETY: only member 0 takes a whole output, for an op member 1 sits out.
+                unsafe { std::slice::from_raw_parts_mut(ptr, len) }
+            }
             _ => unreachable!("buffer {id} is not writable in this part (the plan writes a shared buffer)"),
         }
     }
 
     fn put(&mut self, id: usize, s: &'a mut [f32]) {
-        if !matches!(self.slots[id], Slot::Arena(..)) {
+        if !matches!(self.slots[id], Slot::Arena(..) | Slot::Raw(..)) {
             self.slots[id] = Slot::Mut(s);
         }
     }
@@ -137,28 +155,7 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
         }
         Op::Linear(l) => linear::linear(l, bufs.get(l.input), p(l.weight), p(l.bias), y, scratch, threads),
         Op::Conv1d(c) => {
-            let film = match (c.film, ctx.step, &plan.film) {
-                (Some(_), Some(step), Some(f)) => Some(conv1d::Film {
-                    t_row: &p(f.table_t)[step.t as usize * f.width..][..f.width],
-                    cond: bufs.get(f.cond),
-                    width: f.width,
-                    samples_per_scene: ctx.samples_per_scene,
-                    first_row: ctx.row0,
-                }),
-                _ => None,
-            };
-            let inputs = conv1d::Conv1dInputs {
-                a: bufs.get(c.input),
-                b: c.input_b.map(|b| bufs.get(b)),
-                residual: c.residual.map(|r| bufs.get(r)),
-                film,
-            };
-            let params = conv1d::Conv1dParams {
-                weight: p(c.weight),
-                weight_packed: sh.packed[c.weight].as_deref(),
-                bias: p(c.bias),
-                gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))),
-            };
+            let (inputs, params) = conv1d_args(sh, c, bufs, ctx);
             conv1d::conv1d(c, ctx.rows, &inputs, &params, y, scratch);
         }
         Op::ConvTranspose1d(c) => {
@@ -173,6 +170,30 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
     bufs.put(out, y);
 }
 
+/// A Conv1d's inputs and parameters in this part.
+fn conv1d_args<'b>(sh: &Shared<'b>, c: &Conv1d, bufs: &'b Bufs, ctx: &Ctx<'b>) -> (conv1d::Conv1dInputs<'b>, conv1d::Conv1dParams<'b>) {
+    let p = |id: usize| sh.plan.params[id].data.as_slice();
+    let film = match (c.film, ctx.step, &sh.plan.film) {
+        (Some(_), Some(step), Some(f)) => Some(conv1d::Film {
+            t_row: &p(f.table_t)[step.t as usize * f.width..][..f.width],
+            cond: bufs.get(f.cond),
+            width: f.width,
+            samples_per_scene: ctx.samples_per_scene,
+            first_row: ctx.row0,
+        }),
+        _ => None,
+    };
+    let inputs =
+        conv1d::Conv1dInputs { a: bufs.get(c.input), b: c.input_b.map(|b| bufs.get(b)), residual: c.residual.map(|r| bufs.get(r)), film };
+    let params = conv1d::Conv1dParams {
+        weight: p(c.weight),
+        weight_packed: sh.packed[c.weight].as_deref(),
+        bias: p(c.bias),
+        gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))),
+    };
+    (inputs, params)
+}
+
 /// All N denoising steps of one part; ε̂ of the first step is copied to `first_eps`.
 fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f32], ctx: Ctx, coefs: &[StepCoefs]) {
     for (j, coefs) in coefs.iter().enumerate() {
@@ -182,6 +203,103 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
                 first_eps.copy_from_slice(&bufs.get(d.eps)[..first_eps.len()]);
             }
             run(sh, op, &mut bufs, scratch, &ctx, 1);
+        }
+    }
+}
+
+/// Up to this many rows the denoising loop runs as a team (channels split per op); above it,
+/// rows split between the cores (each part runs every op on its rows, no synchronisation).
+/// Measured (paper preset, 100 steps, denoising ms, three runs each, team vs rows): K = 1
+/// 36–39 vs 57–61, K = 2 47–61 vs 53–69, K = 3 59–69 vs 66–87, K = 4 77–82 vs 84–88, K = 5
+/// 95–110 vs 82–92, K = 10 167–187 vs 148–157: from K = 4 on, the two members spend more on
+/// meeting 35 times a step (and member 1 on waiting out the ops it cannot share) than a core
+/// saves on weights.
+pub const TEAM_MAX_ROWS: usize = 3;
+
+/// Two threads meeting between ops. They spin rather than sleep: the denoiser's ops take
+/// 10–80 µs, and waking a sleeping thread costs about as much (the per-op rayon split that
+/// session 2 tried lost 2× to it).
+struct SpinBarrier {
+    arrived: AtomicUsize,
+    generation: AtomicUsize,
+    /// Set when a member panics, so that the other stops waiting for it.
+    poisoned: AtomicBool,
+}
+
+impl SpinBarrier {
+    fn new() -> Self {
+        SpinBarrier { arrived: AtomicUsize::new(0), generation: AtomicUsize::new(0), poisoned: AtomicBool::new(false) }
+    }
+
+    /// Returns once both threads have called it; what either wrote before is visible after.
+    fn wait(&self) {
+        let generation = self.generation.load(Ordering::Acquire);
+        if self.arrived.fetch_add(1, Ordering::AcqRel) == 1 {
+            self.arrived.store(0, Ordering::Relaxed);
+            self.generation.store(generation + 1, Ordering::Release);
+        } else {
+            while self.generation.load(Ordering::Acquire) == generation {
+                assert!(!self.poisoned.load(Ordering::Relaxed), "the other denoising team member panicked");
+                std::hint::spin_loop();
+            }
+        }
+    }
+}
+
+/// Poisons the barrier if its member unwinds.
+struct PoisonOnPanic<'a>(&'a SpinBarrier);
+
+impl Drop for PoisonOnPanic<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.poisoned.store(true, Ordering::Relaxed);
+        }
+    }
+}
+
+/// One member of a two-thread team that runs all N denoising steps on all rows together: each
+/// Conv1d's output channels are split between the two ([`conv1d::channel_split`]), so each core
+/// streams half of the ≈ 9 MB of U-Net weights per step instead of all of it (the row split's
+/// cost at small K, where a step is bound by reading the weights); member 0 runs the other ops
+/// alone. The members meet at `barrier` after every op.
+#[allow(clippy::too_many_arguments)]
+fn denoise_team(
+    sh: &Shared,
+    mut bufs: Bufs,
+    scratch: &mut [f32],
+    first_eps: Option<&mut [f32]>,
+    ctx: Ctx,
+    coefs: &[StepCoefs],
+    member: usize,
+    barrier: &SpinBarrier,
+) {
+    let _poison = PoisonOnPanic(barrier);
+    let mut first_eps = first_eps;
+    for (j, coefs) in coefs.iter().enumerate() {
+        let ctx = Ctx { step: Some(coefs), ..ctx };
+        for op in &sh.plan.step {
+            match op {
+                Op::Conv1d(c) => {
+                    let mid = conv1d::channel_split(c);
+                    let ch = if member == 0 { 0..mid } else { mid..c.cout };
+                    if !ch.is_empty() {
+                        let (inputs, params) = conv1d_args(sh, c, &bufs, &ctx);
+                        let Slot::Raw(y, len) = bufs.slots[c.output] else { unreachable!("team buffers are raw") };
+                        assert!(len >= ctx.rows * c.cout * c.t_out);
+                        // SAFETY: the members write disjoint channels of the output, which
+                        // neither reads during this op; the barrier below orders it before reads.
+                        unsafe { conv1d::conv1d_channels(c, ctx.rows, &inputs, &params, ch, y, scratch) };
+                    }
+                }
+                _ if member == 0 => {
+                    if let (0, Op::DdpmStep(d), Some(first)) = (j, op, first_eps.as_deref_mut()) {
+                        first.copy_from_slice(&bufs.get(d.eps)[..first.len()]);
+                    }
+                    run(sh, op, &mut bufs, scratch, &ctx, 1);
+                }
+                _ => {}
+            }
+            barrier.wait();
         }
     }
 }
@@ -201,7 +319,9 @@ impl CpuBackend {
         let arena = vec![0f32; placement.len];
         let all_ops = plan.encoder.iter().chain(&plan.step).chain(&plan.finish);
         let len = all_ops.map(|op| scratch_len(op, max_rows, threads)).max().unwrap_or(0);
-        let step_len = plan.step.iter().map(|op| scratch_len(op, max_rows.div_ceil(2), 1)).max().unwrap_or(0);
+        // The second scratch serves half the rows of a row split, or all of a team's.
+        let second_rows = max_rows.div_ceil(2).max(max_rows.min(TEAM_MAX_ROWS));
+        let step_len = plan.step.iter().map(|op| scratch_len(op, second_rows, 1)).max().unwrap_or(0);
         let mut packed = vec![None; plan.params.len()];
         if conv2d_direct::available() {
             for op in &plan.encoder {
@@ -263,7 +383,23 @@ impl Backend for CpuBackend {
         let t = plan.waypoints;
         trajectory::init_sample(req.noise, rows, t, &mut self.bufs[plan.sample]);
         let per = 2 * t;
-        if !req.coefs.is_empty() {
+        if !req.coefs.is_empty() && self.threads >= 2 && rows <= TEAM_MAX_ROWS {
+            let slots = |bufs: &mut [Vec<f32>]| -> Vec<Slot> {
+                bufs.iter_mut().map(|b| Slot::Raw(b.as_mut_ptr(), b.len())).collect()
+            };
+            let (team_a, team_b) = (slots(&mut self.bufs), slots(&mut self.bufs));
+            let [scratch_a, scratch_b] = &mut self.scratch;
+            let first = &mut self.first_eps[..rows * per];
+            let barrier = SpinBarrier::new();
+            let coefs = req.coefs;
+            // Member 1 gets a thread of its own, not a rayon job: a job might wait for a busy
+            // worker while member 0 spins at the barrier for it.
+            std::thread::scope(|scope| {
+                let member_1 = scope.spawn(|| denoise_team(&sh, Bufs::new(team_b, &mut []), scratch_b, None, ctx, coefs, 1, &barrier));
+                denoise_team(&sh, Bufs::new(team_a, &mut []), scratch_a, Some(first), ctx, coefs, 0, &barrier);
+                member_1.join().expect("denoising team member panicked");
+            });
+        } else if !req.coefs.is_empty() {
             // Two parts when there are two cores and two rows; part a gets the extra row.
             let rows_a = if self.threads >= 2 && rows >= 2 { rows.div_ceil(2) } else { rows };
             let (mut part_a, mut part_b) = (Vec::new(), Vec::new());

@@ -47,37 +47,77 @@ pub fn scratch_len(op: &Conv1d, rows: usize) -> usize {
 /// `y = epilogue(W · im2col(x))` for all `rows` at once: one GEMM with `n = rows·t_out`
 /// columns, written transposed (`[n, cout]`), then the epilogue row by row.
 pub fn conv1d(op: &Conv1d, rows: usize, inp: &Conv1dInputs, p: &Conv1dParams, y: &mut [f32], scratch: &mut [f32]) {
-    let kk = (op.cin_a + op.cin_b) * op.k;
-    let n = rows * op.t_out;
-    let (col, out) = scratch.split_at_mut(kk * n);
-    let col = &mut col[..kk * n];
-    im2col(op, rows, inp.a, inp.b, col);
-    let out = &mut out[..op.cout * n];
-    match p.weight_packed {
-        Some(wt) => skinny_gemm::gemm_wt(op.cout, n, kk, wt, col, out),
-        None => sgemm(op.cout, n, kk, View::row_major(p.weight, kk), View::row_major(col, n), out, 1, op.cout, false, 1),
-    }
-    let block = op.cout * op.t_out;
-    for (r, dst) in y[..rows * block].chunks_mut(block).enumerate() {
-        epilogue(op, inp, p, out, r, dst);
+    assert!(y.len() >= rows * op.cout * op.t_out, "conv1d: output too small");
+    // SAFETY: `y` holds every row's `[cout, t_out]` block (asserted) and is borrowed mutably.
+    unsafe { conv1d_channels(op, rows, inp, p, 0..op.cout, y.as_mut_ptr(), scratch) }
+}
+
+/// Where output channels split between two threads that share an op ([`conv1d_channels`]):
+/// at a multiple of the skinny GEMM's 64-channel block (and so of a GroupNorm group, which the
+/// epilogue needs whole), or nowhere (`cout`) when no such point exists.
+pub fn channel_split(op: &Conv1d) -> usize {
+    let mid = (op.cout / 2).next_multiple_of(skinny_gemm::BLOCK);
+    let per_group = op.gn_mish.as_ref().map_or(1, |gn| op.cout / gn.groups);
+    if mid < op.cout && mid.is_multiple_of(per_group) {
+        mid
+    } else {
+        op.cout
     }
 }
 
-/// Row `r`'s output `[cout, t]` from the GEMM result `out [n, cout]`, one GroupNorm group (or,
-/// without GroupNorm, all channels) at a time over its contiguous `[channels, t]` block: bias;
-/// then GroupNorm (statistics in f64, two passes) and Mish, vectorised; then FiLM bias and residual.
-fn epilogue(op: &Conv1d, inp: &Conv1dInputs, p: &Conv1dParams, out: &[f32], r: usize, dst: &mut [f32]) {
+/// Output channels `ch` (of every row) of [`conv1d`]; `ch` starts at 0 or at
+/// [`channel_split`], so two threads can each run one half of an op.
+///
+/// # Safety
+/// `y` must point to `rows` blocks of `[cout, t_out]` floats, and no other thread may access
+/// channels `ch` of any row while this runs.
+pub unsafe fn conv1d_channels(
+    op: &Conv1d,
+    rows: usize,
+    inp: &Conv1dInputs,
+    p: &Conv1dParams,
+    ch: std::ops::Range<usize>,
+    y: *mut f32,
+    scratch: &mut [f32],
+) {
+    assert!(ch.start == 0 || ch.start == channel_split(op), "conv1d: channels must start at 0 or at the split");
+    assert!(ch.start <= ch.end && ch.end <= op.cout);
+    let kk = (op.cin_a + op.cin_b) * op.k;
+    let n = rows * op.t_out;
+    let m = ch.len();
+    let (col, out) = scratch.split_at_mut(kk * n);
+    let col = &mut col[..kk * n];
+    im2col(op, rows, inp.a, inp.b, col);
+    let out = &mut out[..m * n];
+    match p.weight_packed {
+        Some(wt) => skinny_gemm::gemm_wt(m, n, kk, &wt[ch.start * kk..], col, out),
+        None => sgemm(m, n, kk, View::row_major(&p.weight[ch.start * kk..], kk), View::row_major(col, n), out, 1, m, false, 1),
+    }
     let t = op.t_out;
+    for r in 0..rows {
+        // SAFETY: channels `ch` of row `r`, inside `y` and this thread's alone (the contract).
+        let dst = unsafe { std::slice::from_raw_parts_mut(y.add((r * op.cout + ch.start) * t), m * t) };
+        epilogue(op, inp, p, out, ch.clone(), r, dst);
+    }
+}
+
+/// Row `r`'s channels `ch` (`dst`, `[ch.len(), t]`) from the GEMM result `out [n, ch.len()]`, one
+/// GroupNorm group (or, without GroupNorm, all of `ch`) at a time over its contiguous
+/// `[channels, t]` block: bias; then GroupNorm (statistics in f64, two passes) and Mish,
+/// vectorised; then FiLM bias and residual.
+fn epilogue(op: &Conv1d, inp: &Conv1dInputs, p: &Conv1dParams, out: &[f32], ch: std::ops::Range<usize>, r: usize, dst: &mut [f32]) {
+    let t = op.t_out;
+    let m = ch.len();
     let group = match (&op.gn_mish, p.gn) {
         (Some(gn), Some(gb)) => Some((gn.eps as f64, gb)),
         _ => None,
     };
-    let per_group = op.gn_mish.as_ref().map_or(op.cout, |gn| op.cout / gn.groups);
+    let per_group = op.gn_mish.as_ref().map_or(m.max(1), |gn| op.cout / gn.groups);
     for (g, block) in dst.chunks_mut(per_group * t).enumerate() {
-        let c0 = g * per_group;
+        let c0 = ch.start + g * per_group;
         for (i, d) in block.chunks_mut(t).enumerate() {
             let (co, b) = (c0 + i, p.bias[c0 + i]);
-            d.iter_mut().enumerate().for_each(|(to, d)| *d = out[(r * t + to) * op.cout + co] + b);
+            d.iter_mut().enumerate().for_each(|(to, d)| *d = out[(r * t + to) * m + co - ch.start] + b);
         }
         if let Some((eps, (gamma, beta))) = group {
             let len = block.len() as f64;
@@ -228,7 +268,17 @@ mod tests {
     #[test]
     fn both_gemm_paths_match_the_direct_definition() {
         // (cin_a, cin_b, cout, t_in, k, stride, pad, groupnorm+film+residual)
-        let cases = [(6, 0, 40, 8, 3, 1, 1, true), (5, 3, 16, 8, 5, 1, 2, true), (7, 0, 33, 9, 3, 2, 1, false), (4, 0, 8, 3, 1, 1, 0, false), (5, 0, 16, 2, 3, 1, 1, true), (3, 2, 8, 4, 1, 1, 0, false)];
+        let cases = [
+            (6, 0, 40, 8, 3, 1, 1, true),
+            (5, 3, 16, 8, 5, 1, 2, true),
+            (7, 0, 33, 9, 3, 2, 1, false),
+            (4, 0, 8, 3, 1, 1, 0, false),
+            (5, 0, 16, 2, 3, 1, 1, true),
+            (3, 2, 8, 4, 1, 1, 0, false),
+            // Wide enough to split between two threads (at 64 and at 128 channels).
+            (6, 2, 128, 4, 3, 1, 1, true),
+            (3, 0, 256, 2, 3, 1, 1, true),
+        ];
         for &(cin_a, cin_b, cout, t_in, k, stride, pad, full) in &cases {
             let t_out = (t_in + 2 * pad - k) / stride + 1;
             let groups = if cout % 8 == 0 { 8 } else { 1 };
@@ -274,6 +324,15 @@ mod tests {
                     for (i, (&got, &w)) in y.iter().zip(&want).enumerate() {
                         assert!((got as f64 - w).abs() <= 1e-5 * w.abs().max(1.0), "case {cin_a}+{cin_b}->{cout} k{k} s{stride} rows {rows} {path} [{i}]: {got} vs {w}");
                     }
+                    // The two halves of a split op, run one after the other, give the same floats.
+                    let mid = channel_split(&op);
+                    assert_eq!(mid < cout, cout >= 128, "case ->{cout}: split at {mid}");
+                    let mut halves = vec![f32::NAN; y.len()];
+                    for ch in [0..mid, mid..cout] {
+                        // SAFETY: `halves` holds every row, and nothing else touches it.
+                        unsafe { conv1d_channels(&op, rows, &inp, p, ch, halves.as_mut_ptr(), &mut scratch) };
+                    }
+                    assert_eq!(halves, y, "case ->{cout} {path}: split at {mid}");
                 }
             }
         }

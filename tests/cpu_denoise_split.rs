@@ -1,0 +1,44 @@
+//! The CPU executor shares the denoising loop between two cores in two ways: up to
+//! `TEAM_MAX_ROWS` rows as a team that splits every Conv1d's output channels, above it by rows.
+//! Both must compute every row exactly as one core alone would: noise is keyed by the global row
+//! and no op mixes rows, so the first rows of a larger K are the rows of a smaller K.
+
+use topodiffuser::cpu::TEAM_MAX_ROWS;
+use topodiffuser::weights::WeightSource;
+use topodiffuser::{BackendChoice, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
+
+fn predict(pool: &rayon::ThreadPool, k: usize) -> Prediction {
+    pool.install(|| {
+        // The compact preset has the paper's U-Net (64/128/256 channels), so the team splits
+        // its 128- and 256-channel convs; random weights exercise every path the same way.
+        let cfg = ModelConfig::preset("compact").unwrap();
+        let mut p = Predictor::from_source(cfg.clone(), &WeightSource::init(3), false, BackendChoice::Cpu, k).unwrap();
+        let bev = topodiffuser::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+        p.predict(&bev, &PredictOptions { samples: k, steps: 4, noise: Noise::Seeded(7) }).unwrap()
+    })
+}
+
+#[test]
+fn team_row_split_and_one_core_compute_the_same_rows() {
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let team = predict(&two, TEAM_MAX_ROWS);
+    let rows = predict(&two, TEAM_MAX_ROWS + 1);
+    let alone = predict(&one, TEAM_MAX_ROWS + 1);
+    let per = team.sample_norm.len();
+    assert_eq!(per, TEAM_MAX_ROWS * 8 * 2);
+    // The skinny GEMM accumulates every column in the same order whatever the column count, so
+    // the rows agree to the bit on AVX-512; the general GEMM's blocking may differ by a rounding.
+    let tol = 1e-6;
+    for (name, a, b) in [
+        ("team vs row split", &team.sample_norm[..], &rows.sample_norm[..per]),
+        ("row split vs one core", &rows.sample_norm[..], &alone.sample_norm[..]),
+        ("team first ε̂ vs one core", &team.first_eps[..], &alone.first_eps[..per]),
+    ] {
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(worst <= tol, "{name}: max |Δ| = {worst}");
+    }
+    // The check is not vacuous: the denoised rows moved away from their noise and differ.
+    assert!(team.sample_norm.iter().any(|v| v.abs() > 0.1));
+    assert!(team.sample_norm[..16] != team.sample_norm[16..32]);
+}
