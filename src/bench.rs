@@ -147,6 +147,9 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
     s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1]
 }
 
+/// Pause after each peer run before our next configuration.
+const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
+
 /// Runs every configuration; one predictor per (backend, preset), built for the largest K.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     let total = opts.backends.len() * opts.presets.len() * opts.samples.len() * opts.steps.len();
@@ -190,6 +193,10 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
                         if opts.peer_compile && (opts.peer_compile_samples.is_empty() || opts.peer_compile_samples.contains(&k)) {
                             peer.push(run_peer(python, &weights_file, k, n, opts, "compile"));
                         }
+                        // The kernel tears the peer's process down (GBs of PyTorch) for a second
+                        // or two after it exits; without a pause that lands on our next row (its
+                        // encoder measured 136–147 ms against 92–104 ms without the peer).
+                        std::thread::sleep(PEER_SETTLE);
                     }
                     let flops = prediction_flops(p.plan(), k, n);
                     let p50 = quantile(&total, 0.5);
