@@ -384,10 +384,10 @@ impl Backend for CpuBackend {
         trajectory::init_sample(req.noise, rows, t, &mut self.bufs[plan.sample]);
         let per = 2 * t;
         if !req.coefs.is_empty() && self.threads >= 2 && rows <= TEAM_MAX_ROWS {
-            let slots = |bufs: &mut [Vec<f32>]| -> Vec<Slot> {
-                bufs.iter_mut().map(|b| Slot::Raw(b.as_mut_ptr(), b.len())).collect()
-            };
-            let (team_a, team_b) = (slots(&mut self.bufs), slots(&mut self.bufs));
+            // One raw pointer per buffer, taken once and shared by both members' views.
+            let raw: Vec<(*mut f32, usize)> = self.bufs.iter_mut().map(|b| (b.as_mut_ptr(), b.len())).collect();
+            let slots = || -> Vec<Slot> { raw.iter().map(|&(ptr, len)| Slot::Raw(ptr, len)).collect() };
+            let (team_a, team_b) = (slots(), slots());
             let [scratch_a, scratch_b] = &mut self.scratch;
             let first = &mut self.first_eps[..rows * per];
             let barrier = SpinBarrier::new();
