@@ -103,7 +103,7 @@ pub fn conv2d(
 
 /// Columns `p0..p0 + n` of the im2col matrix `[cin·k·k, oh·ow]`, row-major with row length `n`.
 /// Walks the tile one output-row segment at a time, so stride-1 rows are slice copies.
-pub(super) fn im2col(op: &Conv2d, x: &[f32], p0: usize, n: usize, col: &mut [f32]) {
+fn im2col(op: &Conv2d, x: &[f32], p0: usize, n: usize, col: &mut [f32]) {
     let (k, s, pad) = (op.k, op.stride, op.pad);
     for ci in 0..op.cin {
         let plane = &x[ci * op.h * op.w..(ci + 1) * op.h * op.w];
@@ -219,7 +219,7 @@ mod tests {
         case(1, 8, 6, 10, 3, 2, Act::Sigmoid, false);
         // Enough columns for several tiles (and direct chunks) per thread.
         case(40, 9, 33, 71, 3, 1, Act::Relu, true);
-        // Every register-block height (cout mod 12), stride-2 tiles longer than a chunk, and
+        // Every register-block height (cout mod 12), stride-2 convs on odd sizes, and
         // the activations the direct kernel applies after its store.
         case(7, 25, 19, 23, 3, 1, Act::None, true);
         case(3, 13, 8, 8, 3, 1, Act::Mish, false);
