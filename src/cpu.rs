@@ -194,13 +194,20 @@ fn conv1d_args<'b>(sh: &Shared<'b>, c: &Conv1d, bufs: &'b Bufs, ctx: &Ctx<'b>) -
     (inputs, params)
 }
 
+/// Before the first step's DDPM update: copies its ε̂ to `first`.
+fn keep_first_eps(op: &Op, bufs: &Bufs, first: &mut [f32]) {
+    if let Op::DdpmStep(d) = op {
+        first.copy_from_slice(&bufs.get(d.eps)[..first.len()]);
+    }
+}
+
 /// All N denoising steps of one part; ε̂ of the first step is copied to `first_eps`.
 fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f32], ctx: Ctx, coefs: &[StepCoefs]) {
     for (j, coefs) in coefs.iter().enumerate() {
         let ctx = Ctx { step: Some(coefs), ..ctx };
         for op in &sh.plan.step {
-            if let (0, Op::DdpmStep(d)) = (j, op) {
-                first_eps.copy_from_slice(&bufs.get(d.eps)[..first_eps.len()]);
+            if j == 0 {
+                keep_first_eps(op, &bufs, first_eps);
             }
             run(sh, op, &mut bufs, scratch, &ctx, 1);
         }
@@ -292,8 +299,8 @@ fn denoise_team(
                     }
                 }
                 _ if member == 0 => {
-                    if let (0, Op::DdpmStep(d), Some(first)) = (j, op, first_eps.as_deref_mut()) {
-                        first.copy_from_slice(&bufs.get(d.eps)[..first.len()]);
+                    if let (0, Some(first)) = (j, first_eps.as_deref_mut()) {
+                        keep_first_eps(op, &bufs, first);
                     }
                     run(sh, op, &mut bufs, scratch, &ctx, 1);
                 }

@@ -41,20 +41,12 @@ pub fn available() -> bool {
 
 /// Floats of the packed weights of `op`.
 pub fn packed_len(op: &Conv2d) -> usize {
-    op.cout.div_ceil(MR) * MR * op.cin * op.k * op.k
+    super::skinny_gemm::blocked_len(op.cout, op.cin * op.k * op.k, MR)
 }
 
 /// `w [cout, cin·k·k]` → the `[⌈cout/MR⌉][cin·k·k][MR]` layout the kernel reads.
 pub fn pack(op: &Conv2d, w: &[f32]) -> Vec<f32> {
-    let kk = op.cin * op.k * op.k;
-    let mut t = vec![0f32; packed_len(op)];
-    for co in 0..op.cout {
-        let (blk, lane) = (co / MR, co % MR);
-        for p in 0..kk {
-            t[(blk * kk + p) * MR + lane] = w[co * kk + p];
-        }
-    }
-    t
+    super::skinny_gemm::pack_blocked(w, op.cout, op.cin * op.k * op.k, MR)
 }
 
 /// How the kernel reaches a convolution's input.

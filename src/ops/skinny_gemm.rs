@@ -27,16 +27,28 @@ pub const BLOCK: usize = 64;
 
 /// Floats of a packed `[m, k]` weight.
 pub fn packed_len(m: usize, k: usize) -> usize {
-    m.div_ceil(BLOCK) * BLOCK * k
+    blocked_len(m, k, BLOCK)
 }
 
 /// `W [m, k]` row-major → the packed `[m/64][k][64]` layout [`gemm_wt`] reads (zero-padded).
 pub fn pack(w: &[f32], m: usize, k: usize) -> Vec<f32> {
-    let mut t = vec![0f32; packed_len(m, k)];
+    pack_blocked(w, m, k, BLOCK)
+}
+
+/// Floats of `[⌈m/block⌉][k][block]`.
+pub fn blocked_len(m: usize, k: usize, block: usize) -> usize {
+    m.div_ceil(block) * block * k
+}
+
+/// `W [m, k]` row-major → `[⌈m/block⌉][k][block]`, rows zero-padded to whole blocks: the layout
+/// of the AVX-512 kernels that broadcast or load `block` output channels per reduction step
+/// (this GEMM, and the encoder's direct convolution).
+pub fn pack_blocked(w: &[f32], m: usize, k: usize, block: usize) -> Vec<f32> {
+    let mut t = vec![0f32; blocked_len(m, k, block)];
     for i in 0..m {
-        let (blk, lane) = (i / BLOCK, i % BLOCK);
+        let (blk, lane) = (i / block, i % block);
         for p in 0..k {
-            t[(blk * k + p) * BLOCK + lane] = w[i * k + p];
+            t[(blk * k + p) * block + lane] = w[i * k + p];
         }
     }
     t
