@@ -17,7 +17,8 @@ use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
 use crate::cpu_arena::{self, Placement};
-use crate::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear, skinny_gemm, trajectory};
+use crate::ops::conv1d::{self, Seq, SeqLayout};
+use crate::ops::{conv2d, conv2d_direct, conv_transpose, linear, trajectory};
 use crate::plan::{Conv1d, Extent, Op, Plan};
 
 /// What an op needs besides buffers: which rows it runs on and the step's data.
@@ -107,9 +108,12 @@ impl<'a> Bufs<'a> {
 /// Read-only state every part shares.
 struct Shared<'a> {
     plan: &'a Plan,
-    /// Per parameter: the weights packed for the AVX-512 kernels (the encoder's Conv2d for the
-    /// direct kernel, the denoiser's Conv1d for the skinny GEMM), when the CPU runs them.
+    /// Per parameter: the weights packed for the CPU kernels (the encoder's Conv2d for the
+    /// direct AVX-512 kernel when the CPU runs it; the denoiser's Conv1d and ConvTranspose1d for
+    /// the skinny GEMM, always).
     packed: &'a [Option<Vec<f32>>],
+    /// Per buffer, how the CPU lays it out ([`step_layouts`]).
+    layouts: &'a [SeqLayout],
 }
 
 pub struct CpuBackend {
@@ -123,8 +127,39 @@ pub struct CpuBackend {
     /// ε̂ of the first step, `[max_rows, 2, T]`.
     first_eps: Vec<f32>,
     packed: Vec<Option<Vec<f32>>>,
+    layouts: Vec<SeqLayout>,
+    /// Per buffer, floats per denoiser row (per-row buffers; in their CPU layout) or in all (fixed).
+    row_lens: Vec<usize>,
     max_rows: usize,
     threads: usize,
+}
+
+/// Per buffer, its CPU layout: the U-Net's activations (every buffer that only the step's
+/// Conv1d and ConvTranspose1d ops write and read) channels-last with the zero rows the widest
+/// tap needs, everything else (the sample, ε̂, the encoder's maps) as the plan lays it out.
+fn step_layouts(plan: &Plan) -> Vec<SeqLayout> {
+    let is_conv = |op: &Op| matches!(op, Op::Conv1d(_) | Op::ConvTranspose1d(_));
+    let pad = plan
+        .step
+        .iter()
+        .map(|op| match op {
+            Op::Conv1d(c) => conv1d::pad_needed(c),
+            Op::ConvTranspose1d(c) => conv1d::pad_needed_transposed(c),
+            _ => 0,
+        })
+        .max()
+        .unwrap_or(0);
+    let mut last = vec![false; plan.buffers.len()];
+    for op in plan.step.iter().filter(|op| is_conv(op)) {
+        last[op.output()] = true;
+    }
+    let all_ops = plan.encoder.iter().chain(&plan.step).chain(&plan.finish);
+    for op in all_ops.filter(|op| !is_conv(op)) {
+        for id in plan.reads(op).into_iter().chain([op.output()]) {
+            last[id] = false;
+        }
+    }
+    last.iter().map(|&l| if l { SeqLayout::ChannelsLast { pad } } else { SeqLayout::ChannelsFirst }).collect()
 }
 
 fn scratch_len(op: &Op, rows: usize, threads: usize) -> usize {
@@ -133,7 +168,7 @@ fn scratch_len(op: &Op, rows: usize, threads: usize) -> usize {
         Op::ConvTranspose2d(c) => conv_transpose::scratch_len_2d(c),
         Op::Linear(l) => linear::scratch_len(l),
         Op::Conv1d(c) => conv1d::scratch_len(c, rows),
-        Op::ConvTranspose1d(c) => conv_transpose::scratch_len_1d(c, rows),
+        Op::ConvTranspose1d(c) => conv1d::scratch_len_transposed(c, rows),
         Op::DdpmStep(_) | Op::Decode(_) => 0,
     }
 }
@@ -156,10 +191,11 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
         Op::Linear(l) => linear::linear(l, bufs.get(l.input), p(l.weight), p(l.bias), y, scratch, threads),
         Op::Conv1d(c) => {
             let (inputs, params) = conv1d_args(sh, c, bufs, ctx);
-            conv1d::conv1d(c, ctx.rows, &inputs, &params, y, scratch);
+            conv1d::conv1d(c, ctx.rows, &inputs, &params, y, sh.layouts[out], scratch);
         }
         Op::ConvTranspose1d(c) => {
-            conv_transpose::conv_transpose1d(c, ctx.rows, bufs.get(c.input), p(c.weight), p(c.bias), y, scratch, threads)
+            let x = Seq { data: bufs.get(c.input), layout: sh.layouts[c.input] };
+            conv1d::conv_transpose1d(c, ctx.rows, x, packed(sh, c.weight), p(c.bias), y, sh.layouts[out], scratch)
         }
         Op::DdpmStep(d) => {
             let step = ctx.step.expect("DDPM op runs inside a step");
@@ -168,6 +204,11 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
         Op::Decode(d) => trajectory::decode(d, ctx.rows, plan.waypoints, bufs.get(d.sample), y),
     }
     bufs.put(out, y);
+}
+
+/// The packed weight of a denoiser op.
+fn packed<'b>(sh: &Shared<'b>, weight: usize) -> &'b [f32] {
+    sh.packed[weight].as_deref().expect("the denoiser's weights are packed at load")
 }
 
 /// A Conv1d's inputs and parameters in this part.
@@ -183,11 +224,10 @@ fn conv1d_args<'b>(sh: &Shared<'b>, c: &Conv1d, bufs: &'b Bufs, ctx: &Ctx<'b>) -
         }),
         _ => None,
     };
-    let inputs =
-        conv1d::Conv1dInputs { a: bufs.get(c.input), b: c.input_b.map(|b| bufs.get(b)), residual: c.residual.map(|r| bufs.get(r)), film };
+    let seq = |id: usize| Seq { data: bufs.get(id), layout: sh.layouts[id] };
+    let inputs = conv1d::Conv1dInputs { a: seq(c.input), b: c.input_b.map(seq), residual: c.residual.map(seq), film };
     let params = conv1d::Conv1dParams {
-        weight: p(c.weight),
-        weight_packed: sh.packed[c.weight].as_deref(),
+        packed: packed(sh, c.weight),
         bias: p(c.bias),
         gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))),
     };
@@ -285,17 +325,30 @@ fn denoise_team(
     for (j, coefs) in coefs.iter().enumerate() {
         let ctx = Ctx { step: Some(coefs), ..ctx };
         for op in &sh.plan.step {
+            // The members' channels of a convolution; member 0 runs any other op alone.
+            let part = |cout: usize, mid: usize| if member == 0 { 0..mid } else { mid..cout };
+            let out = op.output();
+            let (y, len) = match bufs.slots[out] {
+                Slot::Raw(y, len) => (y, len),
+                _ => unreachable!("team buffers are raw"),
+            };
             match op {
                 Op::Conv1d(c) => {
-                    let mid = conv1d::channel_split(c);
-                    let ch = if member == 0 { 0..mid } else { mid..c.cout };
+                    let ch = part(c.cout, conv1d::channel_split(c.cout, conv1d::per_group(c)));
                     if !ch.is_empty() {
                         let (inputs, params) = conv1d_args(sh, c, &bufs, &ctx);
-                        let Slot::Raw(y, len) = bufs.slots[c.output] else { unreachable!("team buffers are raw") };
-                        assert!(len >= ctx.rows * c.cout * c.t_out);
                         // SAFETY: the members write disjoint channels of the output, which
                         // neither reads during this op; the barrier below orders it before reads.
-                        unsafe { conv1d::conv1d_channels(c, ctx.rows, &inputs, &params, ch, y, scratch) };
+                        unsafe { conv1d::conv1d_channels(c, ctx.rows, &inputs, &params, ch, y, len, sh.layouts[out], scratch) };
+                    }
+                }
+                Op::ConvTranspose1d(c) => {
+                    let ch = part(c.cout, conv1d::channel_split(c.cout, 1));
+                    if !ch.is_empty() {
+                        let x = Seq { data: bufs.get(c.input), layout: sh.layouts[c.input] };
+                        let (w, b) = (packed(sh, c.weight), sh.plan.params[c.bias].data.as_slice());
+                        // SAFETY: as for the Conv1d above.
+                        unsafe { conv1d::conv_transpose1d_channels(c, ctx.rows, x, w, b, ch, y, len, sh.layouts[out], scratch) };
                     }
                 }
                 _ if member == 0 => {
@@ -320,8 +373,23 @@ impl CpuBackend {
             assert_eq!(plan.buffers[op.output()].extent, Extent::PerRow, "step op {} writes a fixed buffer", op.kind());
         }
         let placement = cpu_arena::place_encoder(plan);
+        let layouts = step_layouts(plan);
+        let mut row_lens: Vec<usize> = plan.buffers.iter().map(|b| b.len).collect();
+        for op in &plan.step {
+            let (id, c, t) = match op {
+                Op::Conv1d(c) => (c.output, c.cout, c.t_out),
+                Op::ConvTranspose1d(c) => (c.output, c.cout, c.t_out),
+                _ => continue,
+            };
+            assert_eq!(plan.buffers[id].len, c * t, "step buffer {id}: length is not channels × time");
+            row_lens[id] = layouts[id].row_len(c, t);
+        }
         let bufs = (0..plan.buffers.len())
-            .map(|i| if placement.offsets[i].is_some() { Vec::new() } else { vec![0f32; plan.buffer_len(i, max_rows)] })
+            .map(|i| match (placement.offsets[i], plan.buffers[i].extent) {
+                (Some(_), _) => Vec::new(),
+                (None, Extent::PerRow) => vec![0f32; row_lens[i] * max_rows],
+                (None, Extent::Fixed) => vec![0f32; row_lens[i]],
+            })
             .collect();
         let arena = vec![0f32; placement.len];
         let all_ops = plan.encoder.iter().chain(&plan.step).chain(&plan.finish);
@@ -337,16 +405,16 @@ impl CpuBackend {
                 }
             }
         }
-        if skinny_gemm::available() {
-            for op in &plan.step {
-                if let Op::Conv1d(c) = op {
-                    let kk = (c.cin_a + c.cin_b) * c.k;
-                    packed[c.weight] = Some(skinny_gemm::pack(&plan.params[c.weight].data, c.cout, kk));
-                }
+        for op in &plan.step {
+            match op {
+                Op::Conv1d(c) => packed[c.weight] = Some(conv1d::pack(c, &plan.params[c.weight].data)),
+                Op::ConvTranspose1d(c) => packed[c.weight] = Some(conv1d::pack_transposed(c, &plan.params[c.weight].data)),
+                _ => {}
             }
         }
         let first_eps = vec![0f32; max_rows * 2 * plan.waypoints];
-        CpuBackend { bufs, arena, placement, scratch: [vec![0f32; len], vec![0f32; step_len]], first_eps, packed, max_rows, threads }
+        let scratch = [vec![0f32; len], vec![0f32; step_len]];
+        CpuBackend { bufs, arena, placement, scratch, first_eps, packed, layouts, row_lens, max_rows, threads }
     }
 }
 
@@ -376,7 +444,7 @@ impl Backend for CpuBackend {
             return Err(Error::arg("samples", format!("this predictor was built for at most {} samples, got {rows}", self.max_rows)));
         }
         let start = Instant::now();
-        let sh = Shared { plan, packed: &self.packed };
+        let sh = Shared { plan, packed: &self.packed, layouts: &self.layouts };
         let ctx = Ctx { rows, row0: 0, samples_per_scene: req.samples, step: None, noise: req.noise };
         self.bufs[plan.bev][..bev.len()].copy_from_slice(bev);
         {
@@ -410,12 +478,12 @@ impl Backend for CpuBackend {
             // Two parts when there are two cores and two rows; part a gets the extra row.
             let rows_a = if self.threads >= 2 && rows >= 2 { rows.div_ceil(2) } else { rows };
             let (mut part_a, mut part_b) = (Vec::new(), Vec::new());
-            for (desc, b) in plan.buffers.iter().zip(self.bufs.iter_mut()) {
+            for ((desc, b), &len) in plan.buffers.iter().zip(self.bufs.iter_mut()).zip(&self.row_lens) {
                 match desc.extent {
                     Extent::PerRow => {
-                        let (a, rest) = b.split_at_mut(rows_a * desc.len);
+                        let (a, rest) = b.split_at_mut(rows_a * len);
                         part_a.push(Slot::Mut(a));
-                        part_b.push(Slot::Mut(&mut rest[..(rows - rows_a) * desc.len]));
+                        part_b.push(Slot::Mut(&mut rest[..(rows - rows_a) * len]));
                     }
                     Extent::Fixed => {
                         let s: &[f32] = b;

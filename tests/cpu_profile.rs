@@ -11,7 +11,8 @@
 
 use std::time::Instant;
 
-use topodiffuser::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear, skinny_gemm};
+use topodiffuser::ops::conv1d::{Seq, SeqLayout};
+use topodiffuser::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear};
 use topodiffuser::plan::{Op, Plan};
 use topodiffuser::weights::WeightSource;
 use topodiffuser::{model, ModelConfig};
@@ -80,24 +81,23 @@ fn per_op_cpu_times() {
     }
     report(&format!("encoder ({preset}, {threads} threads)"), rows, enc);
 
+    // The executor's layout: channels-last with one zero row at each end (the paper U-Net's k3).
     let film = plan.film.as_ref();
+    let last = SeqLayout::ChannelsLast { pad: 1 };
+    let seq = Seq { data: &x, layout: last };
     let mut step = Vec::new();
     for op in &plan.step {
         let t = match op {
             Op::Conv1d(c) => {
-                let packed = skinny_gemm::available().then(|| skinny_gemm::pack(p(c.weight), c.cout, (c.cin_a + c.cin_b) * c.k));
+                let packed = conv1d::pack(c, p(c.weight));
                 let film = c.film.zip(film).map(|(_, f)| conv1d::Film { t_row: &x, cond: &x, width: f.width, samples_per_scene: rows, first_row: 0 });
-                let inputs = conv1d::Conv1dInputs { a: &x, b: c.input_b.map(|_| x.as_slice()), residual: c.residual.map(|_| x.as_slice()), film };
-                let params = conv1d::Conv1dParams {
-                    weight: p(c.weight),
-                    weight_packed: packed.as_deref(),
-                    bias: p(c.bias),
-                    gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))),
-                };
-                best_of(50, || conv1d::conv1d(c, rows, &inputs, &params, &mut y, &mut scratch))
+                let inputs = conv1d::Conv1dInputs { a: seq, b: c.input_b.map(|_| seq), residual: c.residual.map(|_| seq), film };
+                let params = conv1d::Conv1dParams { packed: &packed, bias: p(c.bias), gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
+                best_of(50, || conv1d::conv1d(c, rows, &inputs, &params, &mut y, last, &mut scratch))
             }
             Op::ConvTranspose1d(c) => {
-                best_of(50, || conv_transpose::conv_transpose1d(c, rows, &x, p(c.weight), p(c.bias), &mut y, &mut scratch, 1))
+                let packed = conv1d::pack_transposed(c, p(c.weight));
+                best_of(50, || conv1d::conv_transpose1d(c, rows, seq, &packed, p(c.bias), &mut y, last, &mut scratch))
             }
             _ => continue,
         };

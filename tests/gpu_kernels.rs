@@ -15,6 +15,7 @@ use std::sync::Arc;
 
 use topodiffuser::gpu::{test_context, GpuBackend, GpuContext, Stages};
 use topodiffuser::model::sampler::{Schedule, StepCoefs};
+use topodiffuser::ops::conv1d::{Seq, SeqLayout};
 use topodiffuser::ops::{conv1d, conv2d, conv_transpose, linear, trajectory};
 use topodiffuser::plan::*;
 use topodiffuser::rng::{self, init_normals};
@@ -341,11 +342,13 @@ fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32) -> f32
     let p = |id: usize| plan.params[id].data.as_slice();
     let film =
         c.film.then(|| conv1d::Film { t_row: &p(table)[timestep as usize * width..][..width], cond: &cv, width, samples_per_scene: rows, first_row: 0 });
-    let inputs = conv1d::Conv1dInputs { a: &av, b: (c.cin_b > 0).then_some(bv.as_slice()), residual: c.res.then_some(rv.as_slice()), film };
-    let params = conv1d::Conv1dParams { weight: p(wt), weight_packed: None, bias: p(bias), gn: op.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
+    let first = |data| Seq { data, layout: SeqLayout::ChannelsFirst };
+    let inputs = conv1d::Conv1dInputs { a: first(&av), b: (c.cin_b > 0).then_some(first(&bv)), residual: c.res.then_some(first(&rv)), film };
+    let packed = conv1d::pack(&op, p(wt));
+    let params = conv1d::Conv1dParams { packed: &packed, bias: p(bias), gn: op.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
     let mut want = vec![0f32; rows * c.cout * t_out];
     let mut scratch = vec![0f32; conv1d::scratch_len(&op, rows)];
-    conv1d::conv1d(&op, rows, &inputs, &params, &mut want, &mut scratch);
+    conv1d::conv1d(&op, rows, &inputs, &params, &mut want, SeqLayout::ChannelsFirst, &mut scratch);
 
     let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap();
     let coefs =
@@ -405,8 +408,9 @@ fn conv_t1d_case(ctx: &Arc<GpuContext>, cin: usize, cout: usize, t_in: usize, k:
     let plan = m.plan(vec![], vec![Op::ConvTranspose1d(op.clone())], vec![], None, 8);
     let p = |id: usize| plan.params[id].data.as_slice();
     let mut want = vec![0f32; rows * cout * t_out];
-    let mut scratch = vec![0f32; conv_transpose::scratch_len_1d(&op, rows)];
-    conv_transpose::conv_transpose1d(&op, rows, &xv, p(wt), p(b), &mut want, &mut scratch, 1);
+    let mut scratch = vec![0f32; conv1d::scratch_len_transposed(&op, rows)];
+    let input = Seq { data: &xv, layout: SeqLayout::ChannelsFirst };
+    conv1d::conv_transpose1d(&op, rows, input, &conv1d::pack_transposed(&op, p(wt)), p(b), &mut want, SeqLayout::ChannelsFirst, &mut scratch);
     let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap();
     let coefs = [StepCoefs { t: 0, noise_step: 1, sqrt_ab: 1.0, sqrt_one_minus_ab: 0.0, c_x0: 1.0, c_xt: 0.0, sigma: 0.0, clip: 1.0 }];
     let stages = Stages { encoder: false, init: false, finish: false };

@@ -34,15 +34,23 @@ pub fn exp_fast(x: f32) -> f32 {
     (p * r * r + r + 1.0) * two_k
 }
 
-/// [`mish`] over a slice in place, branch-free (vectorises); the same formula with [`exp_fast`].
+/// [`mish`], branch-free so that loops over it vectorise: the same formula with [`exp_fast`].
+#[inline(always)]
+pub fn mish_fast(x: f32) -> f32 {
+    let n = exp_fast(x.min(20.0));
+    let q = n * (n + 2.0);
+    let m = x * q / (q + 2.0);
+    if x > 20.0 {
+        x
+    } else {
+        m
+    }
+}
+
+/// [`mish_fast`] over a slice in place.
 #[inline]
 pub fn mish_slice(v: &mut [f32]) {
-    for x in v {
-        let n = exp_fast(x.min(20.0));
-        let q = n * (n + 2.0);
-        let m = *x * q / (q + 2.0);
-        *x = if *x > 20.0 { *x } else { m };
-    }
+    v.iter_mut().for_each(|x| *x = mish_fast(*x));
 }
 
 /// `dst[i] = act(src[i] + bias + res[i])` over slices (`src = None`: in place, from `dst`), with

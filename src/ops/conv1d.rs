@@ -1,10 +1,97 @@
-//! 1-D convolution over `[R, C, T]` on the CPU, with the ResBlock epilogue fused:
-//! bias → GroupNorm + Mish → FiLM bias → residual.
+//! The denoiser's 1-D convolutions on the CPU: plain (with the ResBlock epilogue fused: bias →
+//! GroupNorm + Mish → FiLM bias → residual) and transposed.
+//!
+//! The executor keeps the U-Net's activations channels-last (`[R, T + 2·pad, C]`, zero rows
+//! padding each row's ends, [`SeqLayout::ChannelsLast`]): then output time `t` of a convolution
+//! reads the input rows `t·s − pad ..`, one run of `k·C` consecutive floats, and that run is
+//! column `t` of the convolution's GEMM as it lies, so [`skinny_gemm::gemm_columns`] reads it
+//! in place (no im2col). A transposed convolution splits into its `s` output phases, each a
+//! plain convolution over consecutive input rows with every `s`-th tap. Inputs or outputs in
+//! the plan's channels-first layout (the sample, ε̂, and the GPU tests' reference calls) go
+//! through a channels-last copy in the scratch.
 
-use super::act::mish_slice;
-use super::gemm::{sgemm, View};
-use super::skinny_gemm;
-use crate::plan::Conv1d;
+use std::ops::Range;
+
+use super::act::mish_fast;
+use super::skinny_gemm::{self, Runs, BLOCK};
+use crate::plan::{Conv1d, ConvTranspose1d};
+
+/// How the CPU stores a `[R, C, T]` activation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SeqLayout {
+    /// `[R, C, T]`, the plan's layout.
+    ChannelsFirst,
+    /// `[R, T + 2·pad, C]`: per row `pad` zero rows, the `T` time steps (channels contiguous),
+    /// `pad` zero rows. The zero rows must stay zero: ops write only the `T` rows.
+    ChannelsLast { pad: usize },
+}
+
+impl SeqLayout {
+    /// Floats per denoiser row of a `[C, T]` activation.
+    pub fn row_len(self, c: usize, t: usize) -> usize {
+        match self {
+            SeqLayout::ChannelsFirst => c * t,
+            SeqLayout::ChannelsLast { pad } => (t + 2 * pad) * c,
+        }
+    }
+}
+
+/// An activation and its layout.
+#[derive(Clone, Copy)]
+pub struct Seq<'a> {
+    pub data: &'a [f32],
+    pub layout: SeqLayout,
+}
+
+/// A channels-last activation the kernel reads: `[rows, t + 2·pad, c]`.
+#[derive(Clone, Copy)]
+struct Last<'a> {
+    data: &'a [f32],
+    c: usize,
+    t: usize,
+    pad: usize,
+}
+
+impl Last<'_> {
+    /// Offset of time `tau` (`−pad ≤ tau < t + pad`) of row `r`.
+    fn at(&self, r: usize, tau: isize) -> usize {
+        ((r * (self.t + 2 * self.pad)) as isize + self.pad as isize + tau) as usize * self.c
+    }
+}
+
+/// `x` (`[rows, c, t]` in its layout) as a channels-last view with at least `pad` zero rows:
+/// itself, or a copy in the front of `scratch` (the rest is returned).
+fn channels_last<'s>(x: Seq<'s>, c: usize, t: usize, rows: usize, pad: usize, scratch: &'s mut [f32]) -> (Last<'s>, &'s mut [f32]) {
+    if let SeqLayout::ChannelsLast { pad: have } = x.layout {
+        if have >= pad {
+            return (Last { data: &x.data[..rows * (t + 2 * have) * c], c, t, pad: have }, scratch);
+        }
+    }
+    let (copy, rest) = scratch.split_at_mut(rows * (t + 2 * pad) * c);
+    copy.fill(0.0);
+    for r in 0..rows {
+        for tt in 0..t {
+            let dst = &mut copy[(r * (t + 2 * pad) + pad + tt) * c..][..c];
+            for (ci, d) in dst.iter_mut().enumerate() {
+                *d = x.data[index(x.layout, c, t, r, ci, tt)];
+            }
+        }
+    }
+    (Last { data: copy, c, t, pad }, rest)
+}
+
+/// Offset of `(r, c, t)` of a `[R, channels, len]` activation in `layout`.
+fn index(layout: SeqLayout, channels: usize, len: usize, r: usize, c: usize, t: usize) -> usize {
+    match layout {
+        SeqLayout::ChannelsFirst => (r * channels + c) * len + t,
+        SeqLayout::ChannelsLast { pad } => (r * (len + 2 * pad) + pad + t) * channels + c,
+    }
+}
+
+/// Scratch floats for copying `x` channels-last if it is not ([`channels_last`]).
+fn stage_len(rows: usize, c: usize, t: usize, pad: usize) -> usize {
+    rows * (t + 2 * pad) * c
+}
 
 /// The FiLM bias of one step: `table_t[t]` plus the scene's condition terms.
 #[derive(Clone, Copy)]
@@ -22,184 +109,418 @@ pub struct Film<'a> {
 
 /// The op's inputs other than the weights.
 pub struct Conv1dInputs<'a> {
-    pub a: &'a [f32],
-    pub b: Option<&'a [f32]>,
-    pub residual: Option<&'a [f32]>,
+    pub a: Seq<'a>,
+    pub b: Option<Seq<'a>>,
+    pub residual: Option<Seq<'a>>,
     pub film: Option<Film<'a>>,
 }
 
-/// Parameters: weight, bias and, with GroupNorm, gamma and beta.
+/// Parameters: the packed weight ([`pack`]), bias and, with GroupNorm, gamma and beta.
 pub struct Conv1dParams<'a> {
-    pub weight: &'a [f32],
-    /// The weight packed for the skinny GEMM ([`skinny_gemm::pack`]) when the CPU runs it;
-    /// `None` uses the general GEMM on `weight`.
-    pub weight_packed: Option<&'a [f32]>,
+    pub packed: &'a [f32],
     pub bias: &'a [f32],
     pub gn: Option<(&'a [f32], &'a [f32])>,
 }
 
+/// Zero rows a channels-last input of `op` needs so that no tap falls outside it.
+pub fn pad_needed(op: &Conv1d) -> usize {
+    let last_tap = (op.t_out.saturating_sub(1) * op.stride + op.k) as isize - 1 - op.pad as isize;
+    op.pad.max((last_tap - (op.t_in as isize - 1)).max(0) as usize)
+}
+
+/// `w [cout, cin_a + cin_b, k]` → `[⌈cout/32⌉][k·cin_a + k·cin_b][32]`, the reduction ordered
+/// (input, tap, channel): the order of a channels-last run.
+pub fn pack(op: &Conv1d, w: &[f32]) -> Vec<f32> {
+    let cin = op.cin_a + op.cin_b;
+    let kk = cin * op.k;
+    let mut reordered = vec![0f32; op.cout * kk];
+    for co in 0..op.cout {
+        for ci in 0..cin {
+            let (part, c, width) = if ci < op.cin_a { (0, ci, op.cin_a) } else { (op.cin_a * op.k, ci - op.cin_a, op.cin_b) };
+            for j in 0..op.k {
+                reordered[co * kk + part + j * width + c] = w[(co * cin + ci) * op.k + j];
+            }
+        }
+    }
+    skinny_gemm::pack_blocked(&reordered, op.cout, kk, BLOCK)
+}
+
 /// Scratch floats for [`conv1d`] with `rows` rows.
 pub fn scratch_len(op: &Conv1d, rows: usize) -> usize {
-    let n = rows * op.t_out;
-    n * ((op.cin_a + op.cin_b) * op.k + op.cout)
+    let pad = pad_needed(op);
+    stage_len(rows, op.cin_a, op.t_in, pad) + stage_len(rows, op.cin_b, op.t_in, pad) + rows * op.t_out * op.cout + 4 * op.cout
 }
 
-/// `y = epilogue(W · im2col(x))` for all `rows` at once: one GEMM with `n = rows·t_out`
-/// columns, written transposed (`[n, cout]`), then the epilogue row by row.
-pub fn conv1d(op: &Conv1d, rows: usize, inp: &Conv1dInputs, p: &Conv1dParams, y: &mut [f32], scratch: &mut [f32]) {
-    assert!(y.len() >= rows * op.cout * op.t_out, "conv1d: output too small");
-    // SAFETY: `y` holds every row's `[cout, t_out]` block (asserted) and is borrowed mutably.
-    unsafe { conv1d_channels(op, rows, inp, p, 0..op.cout, y.as_mut_ptr(), scratch) }
-}
-
-/// Where output channels split between two threads that share an op ([`conv1d_channels`]):
-/// at a multiple of the skinny GEMM's 64-channel block (and so of a GroupNorm group, which the
-/// epilogue needs whole), or nowhere (`cout`) when no such point exists.
-pub fn channel_split(op: &Conv1d) -> usize {
-    let mid = (op.cout / 2).next_multiple_of(skinny_gemm::BLOCK);
-    let per_group = op.gn_mish.as_ref().map_or(1, |gn| op.cout / gn.groups);
-    if mid < op.cout && mid.is_multiple_of(per_group) {
+/// Where output channels split between two threads that share an op ([`conv1d_channels`],
+/// [`conv_transpose1d_channels`]): at a multiple of the GEMM's 32-channel block and of the
+/// GroupNorm group (`per_group` channels, which the epilogue needs whole), or nowhere (`cout`).
+pub fn channel_split(cout: usize, per_group: usize) -> usize {
+    let mid = (cout / 2).next_multiple_of(BLOCK);
+    if mid < cout && mid.is_multiple_of(per_group.max(1)) {
         mid
     } else {
-        op.cout
+        cout
     }
 }
 
+/// Channels per GroupNorm group of `op` (1 without GroupNorm).
+pub fn per_group(op: &Conv1d) -> usize {
+    op.gn_mish.as_ref().map_or(1, |gn| op.cout / gn.groups)
+}
+
+/// `y = epilogue(conv(x))` for all `rows`, `y` in `y_layout`.
+pub fn conv1d(op: &Conv1d, rows: usize, inp: &Conv1dInputs, p: &Conv1dParams, y: &mut [f32], y_layout: SeqLayout, scratch: &mut [f32]) {
+    // SAFETY: `y` is borrowed mutably for the call.
+    unsafe { conv1d_channels(op, rows, inp, p, 0..op.cout, y.as_mut_ptr(), y.len(), y_layout, scratch) }
+}
+
 /// Output channels `ch` (of every row) of [`conv1d`]; `ch` starts at 0 or at
-/// [`channel_split`], so two threads can each run one half of an op.
+/// [`channel_split`], so two threads can each run one part of an op.
 ///
 /// # Safety
-/// `y` must point to `rows` blocks of `[cout, t_out]` floats, and no other thread may access
-/// channels `ch` of any row while this runs.
+/// `y` must be valid for `y_len` floats, and no other thread may access channels `ch` of any
+/// row of it while this runs.
+#[allow(clippy::too_many_arguments)]
 pub unsafe fn conv1d_channels(
     op: &Conv1d,
     rows: usize,
     inp: &Conv1dInputs,
     p: &Conv1dParams,
-    ch: std::ops::Range<usize>,
+    ch: Range<usize>,
     y: *mut f32,
+    y_len: usize,
+    y_layout: SeqLayout,
     scratch: &mut [f32],
 ) {
-    assert!(ch.start == 0 || ch.start == channel_split(op), "conv1d: channels must start at 0 or at the split");
+    assert!(ch.start == 0 || ch.start == channel_split(op.cout, per_group(op)), "conv1d: channels must start at 0 or at the split");
     assert!(ch.start <= ch.end && ch.end <= op.cout);
-    let kk = (op.cin_a + op.cin_b) * op.k;
-    let n = rows * op.t_out;
-    let m = ch.len();
-    let (col, out) = scratch.split_at_mut(kk * n);
-    let col = &mut col[..kk * n];
-    im2col(op, rows, inp.a, inp.b, col);
-    let out = &mut out[..m * n];
-    match p.weight_packed {
-        Some(wt) => skinny_gemm::gemm_wt(m, n, kk, &wt[ch.start * kk..], col, out),
-        None => sgemm(m, n, kk, View::row_major(&p.weight[ch.start * kk..], kk), View::row_major(col, n), out, 1, m, false, 1),
+    if ch.is_empty() {
+        return;
     }
-    let t = op.t_out;
-    for r in 0..rows {
-        // SAFETY: channels `ch` of row `r`, inside `y` and this thread's alone (the contract).
-        let dst = unsafe { std::slice::from_raw_parts_mut(y.add((r * op.cout + ch.start) * t), m * t) };
-        epilogue(op, inp, p, out, ch.clone(), r, dst);
-    }
-}
-
-/// Row `r`'s channels `ch` (`dst`, `[ch.len(), t]`) from the GEMM result `out [n, ch.len()]`, one
-/// GroupNorm group (or, without GroupNorm, all of `ch`) at a time over its contiguous
-/// `[channels, t]` block: bias; then GroupNorm (statistics in f64, two passes) and Mish,
-/// vectorised; then FiLM bias and residual.
-fn epilogue(op: &Conv1d, inp: &Conv1dInputs, p: &Conv1dParams, out: &[f32], ch: std::ops::Range<usize>, r: usize, dst: &mut [f32]) {
-    let t = op.t_out;
-    let m = ch.len();
-    let group = match (&op.gn_mish, p.gn) {
-        (Some(gn), Some(gb)) => Some((gn.eps as f64, gb)),
-        _ => None,
+    assert!(p.packed.len() >= skinny_gemm::blocked_len(op.cout, (op.cin_a + op.cin_b) * op.k, BLOCK), "conv1d: packed weight too small");
+    let pad = pad_needed(op);
+    let (a, scratch) = channels_last(inp.a, op.cin_a, op.t_in, rows, pad, scratch);
+    let (b, scratch) = match inp.b {
+        Some(b) => {
+            let (v, s) = channels_last(b, op.cin_b, op.t_in, rows, pad, scratch);
+            (Some(v), s)
+        }
+        None => (None, scratch),
     };
-    let per_group = op.gn_mish.as_ref().map_or(m.max(1), |gn| op.cout / gn.groups);
-    for (g, block) in dst.chunks_mut(per_group * t).enumerate() {
-        let c0 = ch.start + g * per_group;
-        for (i, d) in block.chunks_mut(t).enumerate() {
-            let (co, b) = (c0 + i, p.bias[c0 + i]);
-            d.iter_mut().enumerate().for_each(|(to, d)| *d = out[(r * t + to) * m + co - ch.start] + b);
-        }
-        if let Some((eps, (gamma, beta))) = group {
-            let len = block.len() as f64;
-            let mean = block.iter().map(|&v| v as f64).sum::<f64>() / len;
-            let var = block.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / len;
-            let inv = 1.0 / (var + eps).sqrt();
-            for (i, d) in block.chunks_mut(t).enumerate() {
-                let (gm, bt) = (gamma[c0 + i], beta[c0 + i]);
-                d.iter_mut().for_each(|v| *v = (((*v as f64 - mean) * inv) as f32) * gm + bt);
-            }
-            mish_slice(block);
-        }
-        if let (Some(off), Some(f)) = (op.film, inp.film) {
-            let scene = &f.cond[((f.first_row + r) / f.samples_per_scene) * f.width + off..];
-            for (i, d) in block.chunks_mut(t).enumerate() {
-                let add = f.t_row[off + c0 + i] + scene[c0 + i];
-                d.iter_mut().for_each(|v| *v += add);
-            }
-        }
-        if let Some(res) = inp.residual {
-            let res = &res[(r * op.cout + c0) * t..][..block.len()];
-            block.iter_mut().zip(res).for_each(|(v, &x)| *v += x);
-        }
+    let (t, s) = (op.t_out, op.stride);
+    let first_tap = |x: &Last, j: usize| x.at(j / t, ((j % t) * s) as isize - op.pad as isize);
+    let ra = Runs { x: a.data, len: op.k * op.cin_a, at: |j| first_tap(&a, j) };
+    let b_view = b.unwrap_or(Last { data: &[], c: 0, t: 0, pad: 0 });
+    let rb = Runs { x: b_view.data, len: op.k * op.cin_b, at: |j| if b.is_some() { first_tap(&b_view, j) } else { 0 } };
+    let epi = Epilogue {
+        bias: p.bias,
+        gn: op.gn_mish.as_ref().zip(p.gn).map(|(gn, (gamma, beta))| (op.cout / gn.groups, gn.eps, gamma, beta)),
+        film: op.film.zip(inp.film),
+        residual: inp.residual,
+    };
+    let blocks = ch.start / BLOCK..ch.end.div_ceil(BLOCK);
+    // SAFETY: passed on from the caller (channels `ch` of `y` are this thread's).
+    unsafe {
+        with_output(rows, op.cout, t, ch, y, y_len, y_layout, scratch, &epi, |out, len, at| {
+            skinny_gemm::gemm_columns(p.packed, op.cout, blocks, rows * t, &ra, &rb, out, len, |j| at(j / t, j % t));
+        })
     }
 }
 
-/// im2col for a "same" convolution (stride 1, `k = 2·pad + 1`, `t_out = t_in = T`), the
-/// U-Net's blocks: each input row is padded once in a small array, and every tap is then a
-/// fixed-size copy of `T` floats (the general loop's per-segment bookkeeping costs as much as
-/// the GEMM at T = 2).
-fn im2col_same<const T: usize>(op: &Conv1d, rows: usize, a: &[f32], b: Option<&[f32]>, col: &mut [f32]) {
-    let (n, k, pad) = (rows * T, op.k, op.pad);
-    let cin = op.cin_a + op.cin_b;
-    let mut xp = [0f32; 32];
-    assert!(T + 2 * pad <= xp.len(), "im2col_same: padded row too long");
-    for r in 0..rows {
-        for ci in 0..cin {
-            let src = if ci < op.cin_a {
-                &a[(r * op.cin_a + ci) * T..][..T]
-            } else {
-                &b.expect("concat input")[(r * op.cin_b + ci - op.cin_a) * T..][..T]
-            };
-            xp[pad..pad + T].copy_from_slice(src);
-            for j in 0..k {
-                col[(ci * k + j) * n + r * T..][..T].copy_from_slice(&xp[j..j + T]);
-            }
+/// Runs `gemm(out, out_len, at)`, which writes channels `ch` of every row and time (`at(r, t)` is
+/// the offset of time `t` of row `r`, channel 0) into a channels-last output, then the epilogue:
+/// straight into `y` if it is channels-last, else into a copy in `scratch` that is then
+/// transposed into `y`.
+///
+/// # Safety
+/// As for [`conv1d_channels`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn with_output(
+    rows: usize,
+    cout: usize,
+    t: usize,
+    ch: Range<usize>,
+    y: *mut f32,
+    y_len: usize,
+    y_layout: SeqLayout,
+    scratch: &mut [f32],
+    epi: &Epilogue,
+    gemm: impl FnOnce(*mut f32, usize, &dyn Fn(usize, usize) -> usize),
+) {
+    assert!(y_len >= rows * y_layout.row_len(cout, t), "conv1d: output too small");
+    let (stage, tmp) = scratch.split_at_mut(rows * t * cout);
+    match y_layout {
+        SeqLayout::ChannelsLast { pad } => {
+            let at = move |r: usize, tt: usize| (r * (t + 2 * pad) + pad + tt) * cout;
+            gemm(y, y_len, &at);
+            // SAFETY: rows of `t + 2·pad` steps of `cout` floats inside `y`; channels `ch` are ours.
+            unsafe { epilogue(epi, rows, t, cout, ch, y.add(pad * cout), (t + 2 * pad) * cout, tmp) };
         }
-    }
-}
-
-/// im2col over every row: `col[(ci·k + j), r·t_out + to] = x[r, ci, to·s − pad + j]` (0 outside).
-/// The valid `to` of tap `j` are a range `[lo, hi)` computed once per tap; the segments are only
-/// 2–8 floats long, so they are copied by plain loops rather than `memcpy` calls.
-fn im2col(op: &Conv1d, rows: usize, a: &[f32], b: Option<&[f32]>, col: &mut [f32]) {
-    if op.stride == 1 && op.k == 2 * op.pad + 1 && op.t_in == op.t_out && op.pad <= 8 {
-        match op.t_out {
-            1 => return im2col_same::<1>(op, rows, a, b, col),
-            2 => return im2col_same::<2>(op, rows, a, b, col),
-            4 => return im2col_same::<4>(op, rows, a, b, col),
-            8 => return im2col_same::<8>(op, rows, a, b, col),
-            16 => return im2col_same::<16>(op, rows, a, b, col),
-            _ => {}
-        }
-    }
-    let (n, t_out, s, t_in) = (rows * op.t_out, op.t_out, op.stride, op.t_in);
-    for j in 0..op.k {
-        // to·s + j − pad ∈ [0, t_in)  ⇔  to ∈ [lo, hi)
-        let lo = op.pad.saturating_sub(j).div_ceil(s).min(t_out);
-        let hi = ((t_in + op.pad).saturating_sub(j)).div_ceil(s).clamp(lo, t_out);
-        let first = (lo * s + j).saturating_sub(op.pad);
-        for ci in 0..op.cin_a + op.cin_b {
-            let (src, c, cn) = if ci < op.cin_a { (a, ci, op.cin_a) } else { (b.expect("concat input"), ci - op.cin_a, op.cin_b) };
-            let dst = &mut col[(ci * op.k + j) * n..][..n];
-            for (r, d) in dst.chunks_exact_mut(t_out).enumerate() {
-                let x = &src[(r * cn + c) * t_in..][..t_in];
-                d[..lo].fill(0.0);
-                for (q, v) in d[lo..hi].iter_mut().enumerate() {
-                    *v = x[first + q * s];
+        SeqLayout::ChannelsFirst => {
+            let at = |r: usize, tt: usize| (r * t + tt) * cout;
+            gemm(stage.as_mut_ptr(), stage.len(), &at);
+            // SAFETY: `stage` is `[rows, t, cout]`, this thread's.
+            unsafe { epilogue(epi, rows, t, cout, ch.clone(), stage.as_mut_ptr(), t * cout, tmp) };
+            for r in 0..rows {
+                for c in ch.clone() {
+                    for tt in 0..t {
+                        // SAFETY: inside `y` (asserted), channel `c` of row `r` is ours.
+                        unsafe { *y.add((r * cout + c) * t + tt) = stage[(r * t + tt) * cout + c] };
+                    }
                 }
-                d[hi..].fill(0.0);
             }
         }
+    }
+}
+
+/// What follows a convolution's GEMM.
+struct Epilogue<'a> {
+    bias: &'a [f32],
+    /// `(channels per group, eps, gamma, beta)`: GroupNorm, then Mish.
+    gn: Option<(usize, f32, &'a [f32], &'a [f32])>,
+    /// The block's offset in the FiLM tables, and the step's FiLM bias.
+    film: Option<(usize, Film<'a>)>,
+    residual: Option<Seq<'a>>,
+}
+
+/// [`epilogue_body`], compiled for AVX-512 where the CPU has it.
+///
+/// # Safety
+/// As for [`epilogue_body`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn epilogue(e: &Epilogue, rows: usize, t: usize, cout: usize, ch: Range<usize>, base: *mut f32, row_stride: usize, tmp: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn fast(e: &Epilogue, rows: usize, t: usize, cout: usize, ch: Range<usize>, base: *mut f32, row_stride: usize, tmp: &mut [f32]) {
+        // SAFETY: passed on.
+        unsafe { epilogue_body(e, rows, t, cout, ch, base, row_stride, tmp) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if skinny_gemm::available() {
+        // SAFETY: AVX-512F is present; the rest is passed on.
+        return unsafe { fast(e, rows, t, cout, ch, base, row_stride, tmp) };
+    }
+    // SAFETY: passed on.
+    unsafe { epilogue_body(e, rows, t, cout, ch, base, row_stride, tmp) }
+}
+
+/// Channels `ch` of `rows` rows of `[t, cout]` floats (row `r`, time `tt` at
+/// `base + r·row_stride + tt·cout`): bias; then GroupNorm (per channel over time, then per group;
+/// the centred variance in a second pass; group sums in f64) and Mish; then FiLM bias and
+/// residual. Each pass runs over the contiguous channels of one time step, so it vectorises;
+/// with GroupNorm there are three (bias and sums, variance, the rest), without it one.
+///
+/// # Safety
+/// The rows must be valid for reads and writes, and channels `ch` of them this thread's alone.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn epilogue_body(
+    e: &Epilogue,
+    rows: usize,
+    t: usize,
+    cout: usize,
+    ch: Range<usize>,
+    base: *mut f32,
+    row_stride: usize,
+    tmp: &mut [f32],
+) {
+    let m = ch.len();
+    let (sum, rest) = tmp.split_at_mut(m);
+    let (scale, rest) = rest.split_at_mut(m);
+    let (shift, rest) = rest.split_at_mut(m);
+    // What is added after GroupNorm + Mish (FiLM), or with the bias when there is no GroupNorm.
+    let add = &mut rest[..m];
+    let bias = &e.bias[ch.clone()];
+    for r in 0..rows {
+        // SAFETY: time `tt` of row `r`, channels `ch`: inside the rows, ours (the contract).
+        let step = |tt: usize| unsafe { std::slice::from_raw_parts_mut(base.add(r * row_stride + tt * cout + ch.start), m) };
+        match e.film {
+            Some((off, f)) => {
+                let scene = &f.cond[((f.first_row + r) / f.samples_per_scene) * f.width + off + ch.start..][..m];
+                add.iter_mut().zip(&f.t_row[off + ch.start..][..m]).zip(scene).for_each(|((a, x), y)| *a = x + y);
+            }
+            None => add.fill(0.0),
+        }
+        // Time `tt`'s residual: none, a run of channels (channels-last) or scattered (channels-first).
+        let residual = |tt: usize| match e.residual {
+            None => Residual::None,
+            Some(res @ Seq { layout: SeqLayout::ChannelsLast { .. }, .. }) => {
+                Residual::Run(&res.data[index(res.layout, cout, t, r, ch.start, tt)..][..m])
+            }
+            Some(res) => Residual::Scattered(move |c| res.data[index(res.layout, cout, t, r, c, tt)]),
+        };
+        let Some((per_group, eps, gamma, beta)) = e.gn else {
+            add.iter_mut().zip(bias).for_each(|(a, b)| *a += b);
+            for tt in 0..t {
+                let v = step(tt).iter_mut().zip(add.iter());
+                match residual(tt) {
+                    Residual::None => v.for_each(|(v, a)| *v += a),
+                    Residual::Run(res) => v.zip(res).for_each(|((v, a), x)| *v += a + x),
+                    Residual::Scattered(at) => v.zip(ch.clone()).for_each(|((v, a), c)| *v += a + at(c)),
+                }
+            }
+            continue;
+        };
+        sum.fill(0.0);
+        for tt in 0..t {
+            for ((v, b), s) in step(tt).iter_mut().zip(bias).zip(sum.iter_mut()) {
+                *v += b;
+                *s += *v;
+            }
+        }
+        let len = (per_group * t) as f64;
+        for (g, c) in sum.chunks(per_group).zip(shift.chunks_mut(per_group)) {
+            c.fill((g.iter().map(|&s| s as f64).sum::<f64>() / len) as f32);
+        }
+        // `shift` holds each channel's group mean for now.
+        sum.fill(0.0);
+        for tt in 0..t {
+            for ((v, c), s) in step(tt).iter().zip(shift.iter()).zip(sum.iter_mut()) {
+                *s += (v - c) * (v - c);
+            }
+        }
+        for ((g, sc), i) in sum.chunks(per_group).zip(scale.chunks_mut(per_group)).zip((ch.start..).step_by(per_group)) {
+            let inv = 1.0 / (g.iter().map(|&s| s as f64).sum::<f64>() / len + eps as f64).sqrt();
+            sc.iter_mut().zip(&gamma[i..]).for_each(|(sc, &gm)| *sc = (inv * gm as f64) as f32);
+        }
+        for ((sh, sc), &bt) in shift.iter_mut().zip(scale.iter()).zip(&beta[ch.clone()]) {
+            *sh = bt - *sh * sc;
+        }
+        for tt in 0..t {
+            let v = step(tt).iter_mut().zip(scale.iter()).zip(shift.iter()).zip(add.iter());
+            match residual(tt) {
+                Residual::None => v.for_each(|(((v, sc), sh), a)| *v = mish_fast(*v * sc + sh) + a),
+                Residual::Run(res) => v.zip(res).for_each(|((((v, sc), sh), a), x)| *v = mish_fast(*v * sc + sh) + a + x),
+                Residual::Scattered(at) => v.zip(ch.clone()).for_each(|((((v, sc), sh), a), c)| *v = mish_fast(*v * sc + sh) + a + at(c)),
+            }
+        }
+    }
+}
+
+/// One time step's residual in [`epilogue_body`].
+enum Residual<'a, F> {
+    None,
+    Run(&'a [f32]),
+    Scattered(F),
+}
+
+/// One output phase `φ < s` of a transposed convolution: outputs `o = s·q + φ`, each the sum
+/// over `taps` consecutive inputs `i = q + shift ..` with kernel taps `j_max, j_max − s, …`.
+#[derive(Clone, Copy, Debug)]
+struct Phase {
+    phase: usize,
+    outputs: usize,
+    taps: usize,
+    j_max: usize,
+    shift: isize,
+}
+
+fn phases(op: &ConvTranspose1d) -> impl Iterator<Item = Phase> + '_ {
+    let s = op.stride;
+    (0..s.min(op.t_out)).map(move |phase| {
+        // Output o = i·s − pad + j: for o = s·q + φ, j ≡ φ + pad (mod s) and i = q + (φ + pad − j)/s.
+        let j0 = (phase + op.pad) % s;
+        let taps = if j0 < op.k { (op.k - 1 - j0) / s + 1 } else { 0 };
+        let j_max = j0 + taps.saturating_sub(1) * s;
+        let shift = (phase as isize + op.pad as isize - j_max as isize) / s as isize;
+        Phase { phase, outputs: (op.t_out - phase).div_ceil(s), taps, j_max, shift }
+    })
+}
+
+/// Zero rows a channels-last input of `op` needs ([`pad_needed`] for the transposed convolution).
+pub fn pad_needed_transposed(op: &ConvTranspose1d) -> usize {
+    phases(op)
+        .filter(|ph| ph.taps > 0 && ph.outputs > 0)
+        .map(|ph| {
+            let first = ph.shift;
+            let last = (ph.outputs - 1) as isize + ph.shift + ph.taps as isize - 1;
+            (-first).max(last - (op.t_in as isize - 1)).max(0) as usize
+        })
+        .max()
+        .unwrap_or(0)
+}
+
+/// `w [cin, cout, k]` → per phase `[⌈cout/32⌉][taps·cin][32]`, the reduction ordered (tap by
+/// rising input position, channel); phases one after the other.
+pub fn pack_transposed(op: &ConvTranspose1d, w: &[f32]) -> Vec<f32> {
+    let mut packed = Vec::new();
+    for ph in phases(op) {
+        let kk = ph.taps * op.cin;
+        let mut reordered = vec![0f32; op.cout * kk];
+        for co in 0..op.cout {
+            for q in 0..ph.taps {
+                for ci in 0..op.cin {
+                    reordered[co * kk + q * op.cin + ci] = w[(ci * op.cout + co) * op.k + ph.j_max - q * op.stride];
+                }
+            }
+        }
+        packed.extend(skinny_gemm::pack_blocked(&reordered, op.cout, kk, BLOCK));
+    }
+    packed
+}
+
+/// Scratch floats for [`conv_transpose1d`] with `rows` rows.
+pub fn scratch_len_transposed(op: &ConvTranspose1d, rows: usize) -> usize {
+    stage_len(rows, op.cin, op.t_in, pad_needed_transposed(op)) + rows * op.t_out * op.cout + 4 * op.cout
+}
+
+/// `y = conv_transpose(x, w) + b` for all `rows`, `y` in `y_layout`; `packed` from [`pack_transposed`].
+#[allow(clippy::too_many_arguments)]
+pub fn conv_transpose1d(
+    op: &ConvTranspose1d,
+    rows: usize,
+    x: Seq,
+    packed: &[f32],
+    bias: &[f32],
+    y: &mut [f32],
+    y_layout: SeqLayout,
+    scratch: &mut [f32],
+) {
+    // SAFETY: `y` is borrowed mutably for the call.
+    unsafe { conv_transpose1d_channels(op, rows, x, packed, bias, 0..op.cout, y.as_mut_ptr(), y.len(), y_layout, scratch) }
+}
+
+/// Output channels `ch` of [`conv_transpose1d`] (`ch` starts at 0 or at
+/// `channel_split(cout, 1)`).
+///
+/// # Safety
+/// As for [`conv1d_channels`].
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn conv_transpose1d_channels(
+    op: &ConvTranspose1d,
+    rows: usize,
+    x: Seq,
+    packed: &[f32],
+    bias: &[f32],
+    ch: Range<usize>,
+    y: *mut f32,
+    y_len: usize,
+    y_layout: SeqLayout,
+    scratch: &mut [f32],
+) {
+    assert!(ch.start == 0 || ch.start == channel_split(op.cout, 1), "conv_transpose1d: channels must start at 0 or at the split");
+    assert!(ch.start <= ch.end && ch.end <= op.cout);
+    if ch.is_empty() {
+        return;
+    }
+    let (x, scratch) = channels_last(x, op.cin, op.t_in, rows, pad_needed_transposed(op), scratch);
+    let epi = Epilogue { bias, gn: None, film: None, residual: None };
+    let blocks = ch.start / BLOCK..ch.end.div_ceil(BLOCK);
+    // SAFETY: passed on from the caller.
+    unsafe {
+        with_output(rows, op.cout, op.t_out, ch, y, y_len, y_layout, scratch, &epi, |out, len, at| {
+            let mut w0 = 0;
+            for ph in phases(op) {
+                let kk = ph.taps * op.cin;
+                let w = &packed[w0..];
+                w0 += skinny_gemm::blocked_len(op.cout, kk, BLOCK);
+                let q = ph.outputs;
+                let runs = Runs { x: x.data, len: kk, at: |j| if kk == 0 { 0 } else { x.at(j / q, (j % q) as isize + ph.shift) } };
+                let output = |j: usize| at(j / q, (j % q) * op.stride + ph.phase);
+                skinny_gemm::gemm_columns(w, op.cout, blocks.clone(), rows * q, &runs, &skinny_gemm::no_runs(), out, len, output);
+            }
+        })
     }
 }
 
@@ -208,8 +529,18 @@ mod tests {
     use super::*;
     use crate::plan::GroupNormMish;
 
-    /// Direct convolution + epilogue in f64, the definition the fast path must match.
-    fn reference(op: &Conv1d, rows: usize, inp: &Conv1dInputs, p: &Conv1dParams) -> Vec<f64> {
+    /// Direct convolution + epilogue in f64 over `[R, C, T]`, the definition the fast path must match.
+    #[allow(clippy::too_many_arguments)]
+    fn reference(
+        op: &Conv1d,
+        rows: usize,
+        a: &[f32],
+        b: &[f32],
+        w: &[f32],
+        p: &Conv1dParams,
+        film: Option<&Film>,
+        res: Option<&[f32]>,
+    ) -> Vec<f64> {
         let cin = op.cin_a + op.cin_b;
         let t = op.t_out;
         let mut y = vec![0f64; rows * op.cout * t];
@@ -222,11 +553,11 @@ mod tests {
                             let ti = (to * op.stride + j) as isize - op.pad as isize;
                             if ti >= 0 && (ti as usize) < op.t_in {
                                 let x = if ci < op.cin_a {
-                                    inp.a[(r * op.cin_a + ci) * op.t_in + ti as usize]
+                                    a[(r * op.cin_a + ci) * op.t_in + ti as usize]
                                 } else {
-                                    inp.b.unwrap()[(r * op.cin_b + ci - op.cin_a) * op.t_in + ti as usize]
+                                    b[(r * op.cin_b + ci - op.cin_a) * op.t_in + ti as usize]
                                 };
-                                acc += p.weight[(co * cin + ci) * op.k + j] as f64 * x as f64;
+                                acc += w[(co * cin + ci) * op.k + j] as f64 * x as f64;
                             }
                         }
                     }
@@ -249,10 +580,10 @@ mod tests {
             for co in 0..op.cout {
                 for to in 0..t {
                     let i = (r * op.cout + co) * t + to;
-                    if let (Some(off), Some(f)) = (op.film, inp.film) {
+                    if let (Some(off), Some(f)) = (op.film, film) {
                         y[i] += (f.t_row[off + co] + f.cond[((f.first_row + r) / f.samples_per_scene) * f.width + off + co]) as f64;
                     }
-                    if let Some(res) = inp.residual {
+                    if let Some(res) = res {
                         y[i] += res[i] as f64;
                     }
                 }
@@ -265,23 +596,50 @@ mod tests {
         (0..n).map(|i| (((i * 7919 + salt * 104_729) % 2003) as f32 / 1001.0 - 1.0) * 0.5).collect()
     }
 
+    /// `[R, C, T]` → `layout`, zero rows zero.
+    fn to_layout(x: &[f32], rows: usize, c: usize, t: usize, layout: SeqLayout) -> Vec<f32> {
+        let mut y = vec![0f32; rows * layout.row_len(c, t)];
+        for r in 0..rows {
+            for ci in 0..c {
+                for tt in 0..t {
+                    y[index(layout, c, t, r, ci, tt)] = x[(r * c + ci) * t + tt];
+                }
+            }
+        }
+        y
+    }
+
+    /// Every layout combination the executor and the GPU tests use: channels-first in and out,
+    /// channels-last with just enough and with more zero rows, and mixed.
+    fn layouts(pad: usize) -> [(SeqLayout, SeqLayout); 4] {
+        let last = |p| SeqLayout::ChannelsLast { pad: p };
+        [
+            (SeqLayout::ChannelsFirst, SeqLayout::ChannelsFirst),
+            (last(pad), last(pad)),
+            (last(pad + 2), last(0)),
+            (SeqLayout::ChannelsFirst, last(1)),
+        ]
+    }
+
     #[test]
-    fn both_gemm_paths_match_the_direct_definition() {
-        // (cin_a, cin_b, cout, t_in, k, stride, pad, groupnorm+film+residual)
+    fn conv1d_matches_the_direct_definition_in_every_layout_and_split() {
+        // (cin_a, cin_b, cout, t_in, k, stride, pad, groups, groupnorm+film+residual)
         let cases = [
-            (6, 0, 40, 8, 3, 1, 1, true),
-            (5, 3, 16, 8, 5, 1, 2, true),
-            (7, 0, 33, 9, 3, 2, 1, false),
-            (4, 0, 8, 3, 1, 1, 0, false),
-            (5, 0, 16, 2, 3, 1, 1, true),
-            (3, 2, 8, 4, 1, 1, 0, false),
-            // Wide enough to split between two threads (at 64 and at 128 channels).
-            (6, 2, 128, 4, 3, 1, 1, true),
-            (3, 0, 256, 2, 3, 1, 1, true),
+            (6, 0, 40, 8, 3, 1, 1, 8, true),
+            (5, 3, 16, 8, 5, 1, 2, 8, true),
+            (7, 0, 33, 9, 3, 2, 1, 1, false),
+            (4, 0, 8, 3, 1, 1, 0, 1, false),
+            (5, 0, 16, 2, 3, 1, 1, 8, true),
+            (3, 2, 8, 4, 1, 1, 0, 1, false),
+            (3, 2, 11, 5, 4, 1, 2, 1, false),
+            (13, 0, 600, 3, 3, 1, 1, 2, true),
+            // Wide enough to split between two threads (at 32, 64 and 128 channels).
+            (6, 2, 64, 8, 3, 1, 1, 8, true),
+            (6, 2, 128, 4, 3, 1, 1, 8, true),
+            (3, 0, 256, 2, 3, 1, 1, 8, true),
         ];
-        for &(cin_a, cin_b, cout, t_in, k, stride, pad, full) in &cases {
+        for &(cin_a, cin_b, cout, t_in, k, stride, pad, groups, full) in &cases {
             let t_out = (t_in + 2 * pad - k) / stride + 1;
-            let groups = if cout % 8 == 0 { 8 } else { 1 };
             let op = Conv1d {
                 input: 0,
                 input_b: (cin_b > 0).then_some(1),
@@ -305,34 +663,120 @@ mod tests {
                 let (w, bias) = (values(cout * (cin_a + cin_b) * k, 3), values(cout, 4));
                 let (gamma, beta) = (values(cout, 5).iter().map(|g| 1.0 + g).collect::<Vec<_>>(), values(cout, 6));
                 let (t_row, cond, res) = (values(cout + 3, 7), values(2 * (cout + 3), 8), values(rows * cout * t_out, 9));
-                let inp = Conv1dInputs {
-                    a: &a,
-                    b: (cin_b > 0).then_some(b.as_slice()),
-                    residual: full.then_some(res.as_slice()),
-                    film: full.then_some(Film { t_row: &t_row, cond: &cond, width: cout + 3, samples_per_scene: 3, first_row: 1 }),
-                };
-                let wt = skinny_gemm::pack(&w, cout, (cin_a + cin_b) * k);
-                let gn = full.then_some((gamma.as_slice(), beta.as_slice()));
-                let general = Conv1dParams { weight: &w, weight_packed: None, bias: &bias, gn };
-                let skinny = Conv1dParams { weight_packed: Some(&wt), ..general };
-                let want = reference(&op, rows, &inp, &general);
-                let paths = if skinny_gemm::available() { vec![("general", &general), ("skinny", &skinny)] } else { vec![("general", &general)] };
-                for (path, p) in paths {
-                    let mut y = vec![0f32; rows * cout * t_out];
+                let film = Film { t_row: &t_row, cond: &cond, width: cout + 3, samples_per_scene: 3, first_row: 1 };
+                let packed = pack(&op, &w);
+                let p = Conv1dParams { packed: &packed, bias: &bias, gn: full.then_some((gamma.as_slice(), beta.as_slice())) };
+                let want = reference(&op, rows, &a, &b, &w, &p, full.then_some(&film), full.then_some(res.as_slice()));
+                for (li, lo) in layouts(pad_needed(&op)) {
+                    let (ax, bx, rx) = (
+                        to_layout(&a, rows, cin_a, t_in, li),
+                        to_layout(&b, rows, cin_b, t_in, li),
+                        to_layout(&res, rows, cout, t_out, lo),
+                    );
+                    let inp = Conv1dInputs {
+                        a: Seq { data: &ax, layout: li },
+                        b: (cin_b > 0).then_some(Seq { data: &bx, layout: li }),
+                        residual: full.then_some(Seq { data: &rx, layout: lo }),
+                        film: full.then_some(film),
+                    };
+                    let mut y = vec![0f32; rows * lo.row_len(cout, t_out)];
                     let mut scratch = vec![0f32; scratch_len(&op, rows)];
-                    conv1d(&op, rows, &inp, p, &mut y, &mut scratch);
-                    for (i, (&got, &w)) in y.iter().zip(&want).enumerate() {
-                        assert!((got as f64 - w).abs() <= 1e-5 * w.abs().max(1.0), "case {cin_a}+{cin_b}->{cout} k{k} s{stride} rows {rows} {path} [{i}]: {got} vs {w}");
+                    conv1d(&op, rows, &inp, &p, &mut y, lo, &mut scratch);
+                    let case = format!("{cin_a}+{cin_b}->{cout} k{k} s{stride} rows {rows} {li:?}->{lo:?}");
+                    for r in 0..rows {
+                        for c in 0..cout {
+                            for tt in 0..t_out {
+                                let (got, w) = (y[index(lo, cout, t_out, r, c, tt)] as f64, want[(r * cout + c) * t_out + tt]);
+                                assert!((got - w).abs() <= 1e-5 * w.abs().max(1.0), "{case} ({r},{c},{tt}): {got} vs {w}");
+                            }
+                        }
                     }
-                    // The two halves of a split op, run one after the other, give the same floats.
-                    let mid = channel_split(&op);
-                    assert_eq!(mid < cout, cout >= 128, "case ->{cout}: split at {mid}");
-                    let mut halves = vec![f32::NAN; y.len()];
+                    let fresh = to_layout(&vec![0f32; rows * cout * t_out], rows, cout, t_out, lo);
+                    let pads_zero = y.iter().zip(&fresh).enumerate().all(|(i, (v, z))| interior(i, cout, t_out, lo) || v == z);
+                    assert!(pads_zero, "{case}: a zero row was written");
+                    // The two parts of a split op, run one after the other, give the same floats.
+                    let mid = channel_split(cout, per_group(&op));
+                    assert!(mid < cout || ![64, 128, 256].contains(&cout), "case ->{cout}: not split");
+                    let mut halves = vec![0f32; y.len()];
                     for ch in [0..mid, mid..cout] {
                         // SAFETY: `halves` holds every row, and nothing else touches it.
-                        unsafe { conv1d_channels(&op, rows, &inp, p, ch, halves.as_mut_ptr(), &mut scratch) };
+                        unsafe { conv1d_channels(&op, rows, &inp, &p, ch, halves.as_mut_ptr(), halves.len(), lo, &mut scratch) };
                     }
-                    assert_eq!(halves, y, "case ->{cout} {path}: split at {mid}");
+                    assert_eq!(halves, y, "{case}: split at {mid}");
+                }
+            }
+        }
+    }
+
+    /// Whether float `i` of a `layout` buffer is one of the activation's (not a zero row).
+    fn interior(i: usize, c: usize, t: usize, layout: SeqLayout) -> bool {
+        match layout {
+            SeqLayout::ChannelsFirst => true,
+            SeqLayout::ChannelsLast { pad } => (pad..pad + t).contains(&(i / c % (t + 2 * pad))),
+        }
+    }
+
+    #[test]
+    fn conv_transpose1d_matches_the_scatter_definition_in_every_layout() {
+        for &(cin, cout, t_in, k, s, pad) in
+            &[(5, 3, 4, 4, 2, 1), (128, 128, 2, 4, 2, 1), (64, 64, 4, 4, 2, 1), (7, 9, 5, 3, 2, 1), (3, 4, 3, 5, 3, 2), (4, 40, 3, 1, 2, 0)]
+        {
+            let t_out = (t_in - 1) * s + k - 2 * pad;
+            let op = ConvTranspose1d { input: 0, output: 1, weight: 0, bias: 1, cin, cout, t_in, t_out, k, stride: s, pad };
+            let rows = 3;
+            let (x, w, b) = (values(rows * cin * t_in, 1), values(cin * cout * k, 2), values(cout, 3));
+            let mut want: Vec<f64> = (0..rows * cout * t_out).map(|i| b[i / t_out % cout] as f64).collect();
+            for r in 0..rows {
+                for ci in 0..cin {
+                    for ti in 0..t_in {
+                        for co in 0..cout {
+                            for j in 0..k {
+                                let to = (ti * s + j) as isize - pad as isize;
+                                if (0..t_out as isize).contains(&to) {
+                                    want[(r * cout + co) * t_out + to as usize] +=
+                                        w[(ci * cout + co) * k + j] as f64 * x[(r * cin + ci) * t_in + ti] as f64;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            let packed = pack_transposed(&op, &w);
+            for (li, lo) in layouts(pad_needed_transposed(&op)) {
+                let xl = to_layout(&x, rows, cin, t_in, li);
+                let mut y = vec![0f32; rows * lo.row_len(cout, t_out)];
+                let mut scratch = vec![0f32; scratch_len_transposed(&op, rows)];
+                conv_transpose1d(&op, rows, Seq { data: &xl, layout: li }, &packed, &b, &mut y, lo, &mut scratch);
+                let mid = channel_split(cout, 1);
+                let mut halves = vec![0f32; y.len()];
+                for ch in [0..mid, mid..cout] {
+                    // SAFETY: `halves` holds every row, and nothing else touches it.
+                    unsafe {
+                        conv_transpose1d_channels(
+                            &op,
+                            rows,
+                            Seq { data: &xl, layout: li },
+                            &packed,
+                            &b,
+                            ch,
+                            halves.as_mut_ptr(),
+                            halves.len(),
+                            lo,
+                            &mut scratch,
+                        )
+                    };
+                }
+                assert_eq!(halves, y, "{cin}->{cout} k{k} s{s}: split at {mid}");
+                for r in 0..rows {
+                    for c in 0..cout {
+                        for tt in 0..t_out {
+                            let (got, w) = (y[index(lo, cout, t_out, r, c, tt)] as f64, want[(r * cout + c) * t_out + tt]);
+                            assert!(
+                                (got - w).abs() <= 1e-5 * w.abs().max(1.0),
+                                "{cin}->{cout} k{k} s{s} {li:?}->{lo:?} ({r},{c},{tt}): {got} vs {w}"
+                            );
+                        }
+                    }
                 }
             }
         }

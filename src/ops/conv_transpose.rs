@@ -1,10 +1,11 @@
-//! Transposed convolutions on the CPU: `col = Wᵀ · x` by GEMM, then a col2im scatter.
+//! The encoder's transposed 2-D convolutions on the CPU: `col = Wᵀ · x` by GEMM, then a col2im
+//! scatter (the denoiser's 1-D ones are in [`super::conv1d`]).
 
 use rayon::prelude::*;
 
 use super::act;
 use super::gemm::{sgemm, View};
-use crate::plan::{Act, ConvTranspose1d, ConvTranspose2d};
+use crate::plan::{Act, ConvTranspose2d};
 
 /// Scratch floats for [`conv_transpose2d`].
 pub fn scratch_len_2d(op: &ConvTranspose2d) -> usize {
@@ -53,51 +54,6 @@ pub fn conv_transpose2d(
             }
         }
     });
-}
-
-/// Scratch floats for [`conv_transpose1d`] with `rows` rows.
-pub fn scratch_len_1d(op: &ConvTranspose1d, rows: usize) -> usize {
-    rows * op.t_in * (op.cin + op.cout * op.k)
-}
-
-/// `y = conv_transpose(x, w) + b` over rows; `x [R, cin, t_in]`, `w [cin, cout, k]`, `y [R, cout, t_out]`.
-#[allow(clippy::too_many_arguments)]
-pub fn conv_transpose1d(
-    op: &ConvTranspose1d,
-    rows: usize,
-    x: &[f32],
-    w: &[f32],
-    b: &[f32],
-    y: &mut [f32],
-    scratch: &mut [f32],
-    threads: usize,
-) {
-    let n = rows * op.t_in;
-    let ck = op.cout * op.k;
-    let (packed, col) = scratch.split_at_mut(op.cin * n);
-    // [R, cin, t] → [cin, R·t] so one GEMM covers every row.
-    for r in 0..rows {
-        for ci in 0..op.cin {
-            packed[ci * n + r * op.t_in..][..op.t_in].copy_from_slice(&x[(r * op.cin + ci) * op.t_in..][..op.t_in]);
-        }
-    }
-    let col = &mut col[..ck * n];
-    sgemm(ck, n, op.cin, View::transposed(w, ck), View::row_major(packed, n), col, n, 1, false, threads);
-    for r in 0..rows {
-        for co in 0..op.cout {
-            let out = &mut y[(r * op.cout + co) * op.t_out..][..op.t_out];
-            out.fill(b[co]);
-            for kk in 0..op.k {
-                let src = &col[(co * op.k + kk) * n + r * op.t_in..][..op.t_in];
-                for (ti, &v) in src.iter().enumerate() {
-                    let to = (ti * op.stride + kk) as isize - op.pad as isize;
-                    if to >= 0 && (to as usize) < op.t_out {
-                        out[to as usize] += v;
-                    }
-                }
-            }
-        }
-    }
 }
 
 #[cfg(test)]
@@ -157,34 +113,6 @@ mod tests {
         conv_transpose2d(&op, &x, &w, &b, None, &mut y, &mut s, 2);
         for (a, b) in y.iter().zip(&want) {
             assert!((*a as f64 - b).abs() < 1e-5);
-        }
-    }
-
-    #[test]
-    fn conv_transpose1d_matches_scatter_reference_for_each_row() {
-        let op = ConvTranspose1d { input: 0, output: 1, weight: 0, bias: 1, cin: 5, cout: 3, t_in: 4, t_out: 8, k: 4, stride: 2, pad: 1 };
-        let rows = 3;
-        let x = init_normals(1, "x", rows * 5 * 4);
-        let w = init_normals(2, "w", 5 * 3 * 4);
-        let b = init_normals(3, "b", 3);
-        let mut y = vec![0f32; rows * 3 * 8];
-        let mut s = vec![0f32; scratch_len_1d(&op, rows)];
-        conv_transpose1d(&op, rows, &x, &w, &b, &mut y, &mut s, 1);
-        for r in 0..rows {
-            for co in 0..3 {
-                for to in 0..8 {
-                    let mut want = b[co] as f64;
-                    for ci in 0..5 {
-                        for ti in 0..4 {
-                            let kk = to as isize + 1 - 2 * ti as isize;
-                            if (0..4).contains(&kk) {
-                                want += w[(ci * 3 + co) * 4 + kk as usize] as f64 * x[(r * 5 + ci) * 4 + ti] as f64;
-                            }
-                        }
-                    }
-                    assert!((y[(r * 3 + co) * 8 + to] as f64 - want).abs() < 1e-5);
-                }
-            }
         }
     }
 }
