@@ -6,8 +6,13 @@
 //! with no synchronisation inside the loop. Per-op splitting through rayon was tried first and
 //! lost: the denoiser's ops take 10–80 µs, comparable to waking a sleeping worker thread. With
 //! at most [`TEAM_MAX_ROWS`] rows (one core would idle, or both would stream all the weights for
-//! one or two rows) the two cores instead run the loop as a team that splits each Conv1d's
+//! a few rows) the two cores instead run the loop as a team that splits each convolution's
 //! output channels and meets at a spinning barrier after every op ([`denoise_team`]).
+//!
+//! Layouts: the U-Net's activations are kept channels-last with zero rows at both ends
+//! ([`step_layouts`], [`SeqLayout::ChannelsLast`]), so that the denoiser's convolutions read
+//! their GEMM columns in place ([`conv1d`]); the sample, ε̂ and the encoder's maps keep the plan's
+//! layout, which the DDPM update, the caller and the GPU backend share.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
@@ -256,12 +261,13 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
 
 /// Up to this many rows the denoising loop runs as a team (channels split per op); above it,
 /// rows split between the cores (each part runs every op on its rows, no synchronisation).
-/// Measured (paper preset, 100 steps, denoising ms, three runs each, team vs rows): K = 1
-/// 36–39 vs 57–61, K = 2 47–61 vs 53–69, K = 3 59–69 vs 66–87, K = 4 77–82 vs 84–88, K = 5
-/// 95–110 vs 82–92, K = 10 167–187 vs 148–157: from K = 4 on, the two members spend more on
-/// meeting 35 times a step (and member 1 on waiting out the ops it cannot share) than a core
-/// saves on weights.
-pub const TEAM_MAX_ROWS: usize = 3;
+/// Measured (paper preset, 100 steps, ms per step, team vs rows, alternating prediction by
+/// prediction on one predictor, medians of 10–20 each): K = 4 0.43 vs 0.47, K = 5 0.48 vs 0.49
+/// and 0.57 vs 0.57–0.59 (a busier moment), K = 6 0.63 vs 0.61, K = 8 0.87 vs 0.72; in full
+/// bench runs K = 1–3 25–40 vs 50–60 ms per 100 steps. Up to K = 4 each core streaming half of
+/// the ≈ 9 MB of weights per step outweighs meeting 36 times a step; at K = 5 the two tie, and
+/// beyond it the arithmetic dominates and the row split needs no meetings.
+pub const TEAM_MAX_ROWS: usize = 4;
 
 /// Two threads meeting between ops. They spin rather than sleep: the denoiser's ops take
 /// 10–80 µs, and waking a sleeping thread costs about as much (the per-op rayon split that

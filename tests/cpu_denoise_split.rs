@@ -27,8 +27,8 @@ fn team_row_split_and_one_core_compute_the_same_rows() {
     let alone = predict(&one, TEAM_MAX_ROWS + 1);
     let per = team.sample_norm.len();
     assert_eq!(per, TEAM_MAX_ROWS * 8 * 2);
-    // The skinny GEMM accumulates every column in the same order whatever the column count, so
-    // the rows agree to the bit on AVX-512; the general GEMM's blocking may differ by a rounding.
+    // The skinny GEMM and the epilogue compute every output in the same order whatever the rows
+    // and channels a part holds, so the three agree to the bit; the tolerance only bounds it.
     let tol = 1e-6;
     for (name, a, b) in [
         ("team vs row split", &team.sample_norm[..], &rows.sample_norm[..per]),
