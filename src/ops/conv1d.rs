@@ -328,7 +328,7 @@ unsafe fn epilogue_body(
     let m = ch.len();
     let (sum, rest) = tmp.split_at_mut(m);
     let (scale, rest) = rest.split_at_mut(m);
-    let (shift, rest) = rest.split_at_mut(m);
+    let (mean, rest) = rest.split_at_mut(m);
     // What is added after GroupNorm + Mish (FiLM), or with the bias when there is no GroupNorm.
     let add = &mut rest[..m];
     let bias = &e.bias[ch.clone()];
@@ -370,32 +370,42 @@ unsafe fn epilogue_body(
             }
         }
         let len = (per_group * t) as f64;
-        for (g, c) in sum.chunks(per_group).zip(shift.chunks_mut(per_group)) {
-            c.fill((g.iter().map(|&s| s as f64).sum::<f64>() / len) as f32);
+        for (g, c) in sum.chunks(per_group).zip(mean.chunks_mut(per_group)) {
+            c.fill((sum_f64(g) / len) as f32);
         }
-        // `shift` holds each channel's group mean for now.
         sum.fill(0.0);
         for tt in 0..t {
-            for ((v, c), s) in step(tt).iter().zip(shift.iter()).zip(sum.iter_mut()) {
+            for ((v, c), s) in step(tt).iter().zip(mean.iter()).zip(sum.iter_mut()) {
                 *s += (v - c) * (v - c);
             }
         }
         for ((g, sc), i) in sum.chunks(per_group).zip(scale.chunks_mut(per_group)).zip((ch.start..).step_by(per_group)) {
-            let inv = 1.0 / (g.iter().map(|&s| s as f64).sum::<f64>() / len + eps as f64).sqrt();
+            let inv = 1.0 / (sum_f64(g) / len + eps as f64).sqrt();
             sc.iter_mut().zip(&gamma[i..]).for_each(|(sc, &gm)| *sc = (inv * gm as f64) as f32);
         }
-        for ((sh, sc), &bt) in shift.iter_mut().zip(scale.iter()).zip(&beta[ch.clone()]) {
-            *sh = bt - *sh * sc;
-        }
+        // `(v − mean)·(γ / σ) + β` (not `v·s + (β − mean·s)`, which cancels when |mean| ≫ σ).
+        let beta = &beta[ch.clone()];
         for tt in 0..t {
-            let v = step(tt).iter_mut().zip(scale.iter()).zip(shift.iter()).zip(add.iter());
+            let v = step(tt).iter_mut().zip(mean.iter()).zip(scale.iter()).zip(beta).zip(add.iter());
+            let norm = |v: f32, c: f32, sc: f32, bt: f32| mish_fast((v - c) * sc + bt);
             match residual(tt) {
-                Residual::None => v.for_each(|(((v, sc), sh), a)| *v = mish_fast(*v * sc + sh) + a),
-                Residual::Run(res) => v.zip(res).for_each(|((((v, sc), sh), a), x)| *v = mish_fast(*v * sc + sh) + a + x),
-                Residual::Scattered(at) => v.zip(ch.clone()).for_each(|((((v, sc), sh), a), c)| *v = mish_fast(*v * sc + sh) + a + at(c)),
+                Residual::None => v.for_each(|((((v, &c), &sc), &bt), a)| *v = norm(*v, c, sc, bt) + a),
+                Residual::Run(res) => v.zip(res).for_each(|(((((v, &c), &sc), &bt), a), x)| *v = norm(*v, c, sc, bt) + a + x),
+                Residual::Scattered(at) => v.zip(ch.clone()).for_each(|(((((v, &c), &sc), &bt), a), i)| *v = norm(*v, c, sc, bt) + a + at(i)),
             }
         }
     }
+}
+
+/// `Σ v` in f64: eight lanes (so that it vectorises), then across them.
+#[inline(always)]
+fn sum_f64(v: &[f32]) -> f64 {
+    let mut lanes = [0f64; 8];
+    let mut chunks = v.chunks_exact(8);
+    for c in &mut chunks {
+        lanes.iter_mut().zip(c).for_each(|(l, &x)| *l += x as f64);
+    }
+    lanes.iter().sum::<f64>() + chunks.remainder().iter().map(|&x| x as f64).sum::<f64>()
 }
 
 /// One time step's residual in [`epilogue_body`].
