@@ -13,7 +13,7 @@
 use std::ops::Range;
 
 use super::act::mish_fast;
-use super::skinny_gemm::{self, Runs, BLOCK};
+use super::skinny_gemm::{self, Kernel, Runs, BLOCK};
 use crate::plan::{Conv1d, ConvTranspose1d};
 
 /// How the CPU stores a `[R, C, T]` activation.
@@ -222,7 +222,7 @@ pub unsafe fn conv1d_channels(
     // SAFETY: passed on from the caller (channels `ch` of `y` are this thread's).
     unsafe {
         with_output(rows, op.cout, t, ch, y, y_len, y_layout, scratch, &epi, |out, len, at| {
-            skinny_gemm::gemm_columns(p.packed, op.cout, blocks, rows * t, &ra, &rb, out, len, |j| at(j / t, j % t));
+            skinny_gemm::gemm_columns(Kernel::best(), p.packed, op.cout, blocks, rows * t, &ra, &rb, out, len, |j| at(j / t, j % t));
         })
     }
 }
@@ -391,7 +391,9 @@ unsafe fn epilogue_body(
             match residual(tt) {
                 Residual::None => v.for_each(|((((v, &c), &sc), &bt), a)| *v = norm(*v, c, sc, bt) + a),
                 Residual::Run(res) => v.zip(res).for_each(|(((((v, &c), &sc), &bt), a), x)| *v = norm(*v, c, sc, bt) + a + x),
-                Residual::Scattered(at) => v.zip(ch.clone()).for_each(|(((((v, &c), &sc), &bt), a), i)| *v = norm(*v, c, sc, bt) + a + at(i)),
+                Residual::Scattered(at) => {
+                    v.zip(ch.clone()).for_each(|(((((v, &c), &sc), &bt), a), i)| *v = norm(*v, c, sc, bt) + a + at(i))
+                }
             }
         }
     }
@@ -528,7 +530,18 @@ pub unsafe fn conv_transpose1d_channels(
                 let q = ph.outputs;
                 let runs = Runs { x: x.data, len: kk, at: |j| if kk == 0 { 0 } else { x.at(j / q, (j % q) as isize + ph.shift) } };
                 let output = |j: usize| at(j / q, (j % q) * op.stride + ph.phase);
-                skinny_gemm::gemm_columns(w, op.cout, blocks.clone(), rows * q, &runs, &skinny_gemm::no_runs(), out, len, output);
+                skinny_gemm::gemm_columns(
+                    Kernel::best(),
+                    w,
+                    op.cout,
+                    blocks.clone(),
+                    rows * q,
+                    &runs,
+                    &skinny_gemm::no_runs(),
+                    out,
+                    len,
+                    output,
+                );
             }
         })
     }

@@ -73,18 +73,40 @@ pub fn no_runs() -> Runs<'static, fn(usize) -> usize> {
     Runs { x: &[], len: 0, at: |_| 0 }
 }
 
+/// Which implementation of the kernel runs (both read the same packed layout).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// AVX-512F registers; only where [`available`].
+    Avx512,
+    /// Plain loops, anywhere.
+    Portable,
+}
+
+impl Kernel {
+    /// The fastest this CPU runs.
+    pub fn best() -> Self {
+        if available() {
+            Kernel::Avx512
+        } else {
+            Kernel::Portable
+        }
+    }
+}
+
 /// For the output-channel blocks `blocks` of the packed `w` (`[⌈m/32⌉][a.len + b.len][32]`) and
 /// every column `j < n`: `y[out(j) + i] = Σₚ w[i, p] · run_j[p]` for the block's channels
 /// `i < m`, where `run_j` is column j's run of `a` followed by its run of `b`.
 ///
 /// # Panics
-/// If `w` is too short, or a column's run lies outside its input or its outputs outside `y`.
+/// If `w` is too short, a column's run lies outside its input or its outputs outside `y`, or
+/// `kernel` is [`Kernel::Avx512`] on a CPU without it.
 ///
 /// # Safety
 /// `y` must be valid for writes of `y_len` floats, and no other thread may access the written
 /// floats (`out(j) + i` for the blocks' channels) while this runs.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: Fn(usize) -> usize>(
+    kernel: Kernel,
     w: &[f32],
     m: usize,
     blocks: Range<usize>,
@@ -95,25 +117,7 @@ pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: F
     y_len: usize,
     out: FY,
 ) {
-    // SAFETY: passed on.
-    unsafe { columns_with(available(), w, m, blocks, n, a, b, y, y_len, out) }
-}
-
-/// [`gemm_columns`] with the kernel chosen: AVX-512 (`fast`, which must be [`available`]) or portable.
-#[allow(clippy::too_many_arguments)]
-unsafe fn columns_with<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: Fn(usize) -> usize>(
-    fast: bool,
-    w: &[f32],
-    m: usize,
-    blocks: Range<usize>,
-    n: usize,
-    a: &Runs<FA>,
-    b: &Runs<FB>,
-    y: *mut f32,
-    y_len: usize,
-    out: FY,
-) {
-    assert!(!fast || available(), "skinny gemm: AVX-512F is not available");
+    assert!(kernel == Kernel::Portable || available(), "skinny gemm: AVX-512F is not available");
     let kk = a.len + b.len;
     assert!(blocks.end <= m.div_ceil(BLOCK) && w.len() >= blocks.end * kk * BLOCK, "skinny gemm: packed weights too small");
     let ch_end = m.min(blocks.end * BLOCK);
@@ -136,11 +140,10 @@ unsafe fn columns_with<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: Fn(us
             // SAFETY: the first `cols` pointers of each array are columns `j0..j0 + cols`, whose
             // runs and outputs were bounds-checked above; the block holds `kk · 32` floats.
             unsafe {
-                if fast {
+                match kernel {
                     #[cfg(target_arch = "x86_64")]
-                    avx512::tile(&tile, cols);
-                } else {
-                    tile_portable(&tile, cols);
+                    Kernel::Avx512 => avx512::tile(&tile, cols),
+                    _ => tile_portable(&tile, cols),
                 }
             }
             j0 += cols;
@@ -271,15 +274,15 @@ mod tests {
             let wt = pack_blocked(&w, m, k, BLOCK);
             // Column j writes channels at j·(m + 3) (a gap between columns that must stay NaN).
             let stride = m + 3;
-            for fast in [false, true] {
-                if fast && !available() {
+            for kernel in [Kernel::Portable, Kernel::Avx512] {
+                if kernel == Kernel::Avx512 && !available() {
                     continue;
                 }
                 let mut y = vec![f32::NAN; n * stride];
                 let (ra, rb) = (Runs { x: &a, len: ka, at: |j| 3 * j + 1 }, Runs { x: &b, len: kb, at: |j| 2 * j });
                 let blocks = 0..m.div_ceil(BLOCK);
                 // SAFETY: `y` is this thread's, `n · stride` floats long.
-                unsafe { columns_with(fast, &wt, m, blocks, n, &ra, &rb, y.as_mut_ptr(), y.len(), |j| j * stride) };
+                unsafe { gemm_columns(kernel, &wt, m, blocks, n, &ra, &rb, y.as_mut_ptr(), y.len(), |j| j * stride) };
                 for j in 0..n {
                     for i in 0..m {
                         let want: f64 = (0..ka).map(|p| w[i * k + p] as f64 * a[3 * j + 1 + p] as f64).sum::<f64>()
@@ -287,12 +290,12 @@ mod tests {
                         let got = y[j * stride + i] as f64;
                         assert!(
                             (got - want).abs() <= 1e-5 * (k as f64).sqrt() * want.abs().max(1.0),
-                            "fast {fast} m {m} n {n} k {k} ({i},{j}): {got} vs {want}"
+                            "{kernel:?} m {m} n {n} k {k} ({i},{j}): {got} vs {want}"
                         );
                     }
                     assert!(
                         y[j * stride + m..][..3].iter().all(|v| v.is_nan()),
-                        "fast {fast} m {m} n {n}: wrote past column {j}'s channels"
+                        "{kernel:?} m {m} n {n}: wrote past column {j}'s channels"
                     );
                 }
             }
