@@ -18,10 +18,10 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use crate::backend::{Backend, RawPrediction, Request, StageTimes};
+use crate::cpu_arena::{self, Placement};
 use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
-use crate::cpu_arena::{self, Placement};
 use crate::ops::conv1d::{self, Seq, SeqLayout};
 use crate::ops::{conv2d, conv2d_direct, conv_transpose, linear, trajectory};
 use crate::plan::{Conv1d, Extent, Op, Plan};
@@ -231,11 +231,8 @@ fn conv1d_args<'b>(sh: &Shared<'b>, c: &Conv1d, bufs: &'b Bufs, ctx: &Ctx<'b>) -
     };
     let seq = |id: usize| Seq { data: bufs.get(id), layout: sh.layouts[id] };
     let inputs = conv1d::Conv1dInputs { a: seq(c.input), b: c.input_b.map(seq), residual: c.residual.map(seq), film };
-    let params = conv1d::Conv1dParams {
-        packed: packed(sh, c.weight),
-        bias: p(c.bias),
-        gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))),
-    };
+    let params =
+        conv1d::Conv1dParams { packed: packed(sh, c.weight), bias: p(c.bias), gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
     (inputs, params)
 }
 
@@ -285,15 +282,23 @@ impl SpinBarrier {
     }
 
     /// Returns once both threads have called it; what either wrote before is visible after.
-    fn wait(&self) {
+    /// While it waits, it asks for `ahead` (the weights its thread reads next) line by line, into
+    /// L2: the waiting is otherwise lost, and the weights come from L3 once per step.
+    fn wait(&self, ahead: &[f32]) {
         let generation = self.generation.load(Ordering::Acquire);
         if self.arrived.fetch_add(1, Ordering::AcqRel) == 1 {
             self.arrived.store(0, Ordering::Relaxed);
             self.generation.store(generation + 1, Ordering::Release);
         } else {
+            let mut lines = ahead.chunks(16);
             while self.generation.load(Ordering::Acquire) == generation {
                 assert!(!self.poisoned.load(Ordering::Relaxed), "the other denoising team member panicked");
-                std::hint::spin_loop();
+                match lines.next() {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: a prefetch has no architectural effect; the address is inside `ahead`.
+                    Some(line) => unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(line.as_ptr().cast()) },
+                    _ => std::hint::spin_loop(),
+                }
             }
         }
     }
@@ -311,10 +316,12 @@ impl Drop for PoisonOnPanic<'_> {
 }
 
 /// One member of a two-thread team that runs all N denoising steps on all rows together: each
-/// Conv1d's output channels are split between the two ([`conv1d::channel_split`]), so each core
-/// streams half of the ≈ 9 MB of U-Net weights per step instead of all of it (the row split's
-/// cost at small K, where a step is bound by reading the weights); member 0 runs the other ops
-/// alone. The members meet at `barrier` after every op.
+/// convolution's output channels are split between the two ([`conv1d::channel_split`]), so each
+/// core streams half of the ≈ 9 MB of U-Net weights per step instead of all of it (the row
+/// split's cost at small K, where a step is bound by reading the weights); member 0 runs the
+/// other ops alone. The members meet at `barrier` after every op, each prefetching its part of
+/// the next op's weights while it waits (K = 1: 0.261–0.276 → 0.247–0.251 ms per step, K = 5:
+/// 1 % faster, in one process, prediction by prediction).
 #[allow(clippy::too_many_arguments)]
 fn denoise_team(
     sh: &Shared,
@@ -328,11 +335,22 @@ fn denoise_team(
 ) {
     let _poison = PoisonOnPanic(barrier);
     let mut first_eps = first_eps;
+    let ops = &sh.plan.step;
+    // The members' channels of a convolution; member 0 runs any other op alone.
+    let part = |cout: usize, mid: usize| if member == 0 { 0..mid } else { mid..cout };
+    // The packed weights this member reads for an op (prefetched while it waits for the op before).
+    let mine = |op: &Op| -> &[f32] {
+        match op {
+            Op::Conv1d(c) => {
+                conv1d::packed_channels(c, packed(sh, c.weight), part(c.cout, conv1d::channel_split(c.cout, conv1d::per_group(c))))
+            }
+            Op::ConvTranspose1d(c) => packed(sh, c.weight),
+            _ => &[],
+        }
+    };
     for (j, coefs) in coefs.iter().enumerate() {
         let ctx = Ctx { step: Some(coefs), ..ctx };
-        for op in &sh.plan.step {
-            // The members' channels of a convolution; member 0 runs any other op alone.
-            let part = |cout: usize, mid: usize| if member == 0 { 0..mid } else { mid..cout };
+        for (oi, op) in ops.iter().enumerate() {
             let out = op.output();
             let (y, len) = match bufs.slots[out] {
                 Slot::Raw(y, len) => (y, len),
@@ -365,7 +383,7 @@ fn denoise_team(
                 }
                 _ => {}
             }
-            barrier.wait();
+            barrier.wait(mine(&ops[(oi + 1) % ops.len()]));
         }
     }
 }

@@ -163,6 +163,15 @@ pub fn channel_split(cout: usize, per_group: usize) -> usize {
     }
 }
 
+/// The part of `packed` ([`pack`]) that output channels `ch` read.
+pub fn packed_channels<'a>(op: &Conv1d, packed: &'a [f32], ch: Range<usize>) -> &'a [f32] {
+    if ch.is_empty() {
+        return &[];
+    }
+    let row = (op.cin_a + op.cin_b) * op.k * BLOCK;
+    &packed[ch.start / BLOCK * row..ch.end.div_ceil(BLOCK) * row]
+}
+
 /// Channels per GroupNorm group of `op` (1 without GroupNorm).
 pub fn per_group(op: &Conv1d) -> usize {
     op.gn_mish.as_ref().map_or(1, |gn| op.cout / gn.groups)
