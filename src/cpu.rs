@@ -23,8 +23,9 @@ use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
 use crate::ops::conv1d::{self, Seq, SeqLayout};
+use crate::ops::skinny_gemm::Kernel;
 use crate::ops::{conv2d, conv2d_direct, conv_transpose, linear, trajectory};
-use crate::plan::{Conv1d, Extent, Op, Plan};
+use crate::plan::{Conv1d, ConvTranspose1d, Extent, Op, Plan};
 
 /// What an op needs besides buffers: which rows it runs on and the step's data.
 #[derive(Clone, Copy)]
@@ -164,6 +165,37 @@ fn step_layouts(plan: &Plan) -> Vec<SeqLayout> {
             last[id] = false;
         }
     }
+    // What the caller reads stays as the plan lays it out.
+    for id in
+        [Some(plan.sample), plan.eps, Some(plan.trajectories), Some(plan.road_map), Some(plan.cond), Some(plan.bev)].into_iter().flatten()
+    {
+        last[id] = false;
+    }
+    // A channels-last buffer is read with the shape it was written with (a reshape would not be).
+    let shape = |id: usize| {
+        plan.step.iter().find_map(|op| match op {
+            Op::Conv1d(c) if c.output == id => Some((c.cout, c.t_out)),
+            Op::ConvTranspose1d(c) if c.output == id => Some((c.cout, c.t_out)),
+            _ => None,
+        })
+    };
+    for op in &plan.step {
+        let reads: Vec<(usize, usize, usize)> = match op {
+            Op::Conv1d(c) => {
+                [Some((c.input, c.cin_a, c.t_in)), c.input_b.map(|b| (b, c.cin_b, c.t_in)), c.residual.map(|r| (r, c.cout, c.t_out))]
+                    .into_iter()
+                    .flatten()
+                    .collect()
+            }
+            Op::ConvTranspose1d(c) => vec![(c.input, c.cin, c.t_in)],
+            _ => Vec::new(),
+        };
+        for (id, c, t) in reads {
+            if last[id] {
+                assert_eq!(shape(id), Some((c, t)), "step buffer {id} is read as [{c}, {t}] but written with another shape");
+            }
+        }
+    }
     last.iter().map(|&l| if l { SeqLayout::ChannelsLast { pad } } else { SeqLayout::ChannelsFirst }).collect()
 }
 
@@ -200,7 +232,7 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
         }
         Op::ConvTranspose1d(c) => {
             let x = Seq { data: bufs.get(c.input), layout: sh.layouts[c.input] };
-            conv1d::conv_transpose1d(c, ctx.rows, x, packed(sh, c.weight), p(c.bias), y, sh.layouts[out], scratch)
+            conv1d::conv_transpose1d(c, ctx.rows, x, &transposed_params(sh, c), y, sh.layouts[out], scratch)
         }
         Op::DdpmStep(d) => {
             let step = ctx.step.expect("DDPM op runs inside a step");
@@ -214,6 +246,11 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
 /// The packed weight of a denoiser op.
 fn packed<'b>(sh: &Shared<'b>, weight: usize) -> &'b [f32] {
     sh.packed[weight].as_deref().expect("the denoiser's weights are packed at load")
+}
+
+/// A ConvTranspose1d's parameters.
+fn transposed_params<'b>(sh: &Shared<'b>, c: &ConvTranspose1d) -> conv1d::TransposedParams<'b> {
+    conv1d::TransposedParams { packed: packed(sh, c.weight), bias: &sh.plan.params[c.bias].data, kernel: Kernel::best() }
 }
 
 /// A Conv1d's inputs and parameters in this part.
@@ -231,8 +268,12 @@ fn conv1d_args<'b>(sh: &Shared<'b>, c: &Conv1d, bufs: &'b Bufs, ctx: &Ctx<'b>) -
     };
     let seq = |id: usize| Seq { data: bufs.get(id), layout: sh.layouts[id] };
     let inputs = conv1d::Conv1dInputs { a: seq(c.input), b: c.input_b.map(seq), residual: c.residual.map(seq), film };
-    let params =
-        conv1d::Conv1dParams { packed: packed(sh, c.weight), bias: p(c.bias), gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
+    let params = conv1d::Conv1dParams {
+        packed: packed(sh, c.weight),
+        bias: p(c.bias),
+        gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))),
+        kernel: Kernel::best(),
+    };
     (inputs, params)
 }
 
@@ -338,7 +379,8 @@ fn denoise_team(
     let ops = &sh.plan.step;
     // The members' channels of a convolution; member 0 runs any other op alone.
     let part = |cout: usize, mid: usize| if member == 0 { 0..mid } else { mid..cout };
-    // The packed weights this member reads for an op (prefetched while it waits for the op before).
+    // The packed weights this member reads for an op (prefetched while it waits for the op before;
+    // all of a transposed convolution's, whose phases interleave the two members' parts).
     let mine = |op: &Op| -> &[f32] {
         match op {
             Op::Conv1d(c) => {
@@ -361,8 +403,9 @@ fn denoise_team(
                     let ch = part(c.cout, conv1d::channel_split(c.cout, conv1d::per_group(c)));
                     if !ch.is_empty() {
                         let (inputs, params) = conv1d_args(sh, c, &bufs, &ctx);
-                        // SAFETY: the members write disjoint channels of the output, which
-                        // neither reads during this op; the barrier below orders it before reads.
+                        // SAFETY: the members read and write only their own channels of the
+                        // output, and only read the inputs; the barrier below orders the writes
+                        // before the next op's reads.
                         unsafe { conv1d::conv1d_channels(c, ctx.rows, &inputs, &params, ch, y, len, sh.layouts[out], scratch) };
                     }
                 }
@@ -370,9 +413,20 @@ fn denoise_team(
                     let ch = part(c.cout, conv1d::channel_split(c.cout, 1));
                     if !ch.is_empty() {
                         let x = Seq { data: bufs.get(c.input), layout: sh.layouts[c.input] };
-                        let (w, b) = (packed(sh, c.weight), sh.plan.params[c.bias].data.as_slice());
                         // SAFETY: as for the Conv1d above.
-                        unsafe { conv1d::conv_transpose1d_channels(c, ctx.rows, x, w, b, ch, y, len, sh.layouts[out], scratch) };
+                        unsafe {
+                            conv1d::conv_transpose1d_channels(
+                                c,
+                                ctx.rows,
+                                x,
+                                &transposed_params(sh, c),
+                                ch,
+                                y,
+                                len,
+                                sh.layouts[out],
+                                scratch,
+                            )
+                        };
                     }
                 }
                 _ if member == 0 => {

@@ -1,5 +1,6 @@
 //! The CPU executor shares the denoising loop between two cores in two ways: up to
-//! `TEAM_MAX_ROWS` rows as a team that splits every Conv1d's output channels, above it by rows.
+//! `TEAM_MAX_ROWS` rows as a team that splits every convolution's output channels, above it by
+//! rows.
 //! Both must compute every row exactly as one core alone would: noise is keyed by the global row
 //! and no op mixes rows, so the first rows of a larger K are the rows of a smaller K.
 

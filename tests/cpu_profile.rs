@@ -12,6 +12,7 @@
 use std::time::Instant;
 
 use topodiffuser::ops::conv1d::{Seq, SeqLayout};
+use topodiffuser::ops::skinny_gemm::Kernel;
 use topodiffuser::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear};
 use topodiffuser::plan::{Op, Plan};
 use topodiffuser::weights::WeightSource;
@@ -81,7 +82,9 @@ fn per_op_cpu_times() {
     }
     report(&format!("encoder ({preset}, {threads} threads)"), rows, enc);
 
-    // The executor's layout: channels-last with one zero row at each end (the paper U-Net's k3).
+    // The executor's layout for the U-Net's inner convs: channels-last with one zero row at each
+    // end (the paper U-Net's k3); the sample and ε̂ convs, which stage channels-first operands in
+    // the executor, are timed the same way here (they are tiny).
     let film = plan.film.as_ref();
     let last = SeqLayout::ChannelsLast { pad: 1 };
     let seq = Seq { data: &x, layout: last };
@@ -92,12 +95,14 @@ fn per_op_cpu_times() {
                 let packed = conv1d::pack(c, p(c.weight));
                 let film = c.film.zip(film).map(|(_, f)| conv1d::Film { t_row: &x, cond: &x, width: f.width, samples_per_scene: rows, first_row: 0 });
                 let inputs = conv1d::Conv1dInputs { a: seq, b: c.input_b.map(|_| seq), residual: c.residual.map(|_| seq), film };
-                let params = conv1d::Conv1dParams { packed: &packed, bias: p(c.bias), gn: c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta))) };
+                let gn = c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta)));
+                let params = conv1d::Conv1dParams { packed: &packed, bias: p(c.bias), gn, kernel: Kernel::best() };
                 best_of(50, || conv1d::conv1d(c, rows, &inputs, &params, &mut y, last, &mut scratch))
             }
             Op::ConvTranspose1d(c) => {
                 let packed = conv1d::pack_transposed(c, p(c.weight));
-                best_of(50, || conv1d::conv_transpose1d(c, rows, seq, &packed, p(c.bias), &mut y, last, &mut scratch))
+                let params = conv1d::TransposedParams { packed: &packed, bias: p(c.bias), kernel: Kernel::best() };
+                best_of(50, || conv1d::conv_transpose1d(c, rows, seq, &params, &mut y, last, &mut scratch))
             }
             _ => continue,
         };

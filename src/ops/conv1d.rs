@@ -115,11 +115,20 @@ pub struct Conv1dInputs<'a> {
     pub film: Option<Film<'a>>,
 }
 
-/// Parameters: the packed weight ([`pack`]), bias and, with GroupNorm, gamma and beta.
+/// Parameters: the packed weight ([`pack`]), bias and, with GroupNorm, gamma and beta; and the
+/// GEMM kernel to run ([`Kernel::best`] but in tests).
 pub struct Conv1dParams<'a> {
     pub packed: &'a [f32],
     pub bias: &'a [f32],
     pub gn: Option<(&'a [f32], &'a [f32])>,
+    pub kernel: Kernel,
+}
+
+/// A transposed convolution's parameters: the packed weight ([`pack_transposed`]), bias, kernel.
+pub struct TransposedParams<'a> {
+    pub packed: &'a [f32],
+    pub bias: &'a [f32],
+    pub kernel: Kernel,
 }
 
 /// Zero rows a channels-last input of `op` needs so that no tap falls outside it.
@@ -156,7 +165,7 @@ pub fn scratch_len(op: &Conv1d, rows: usize) -> usize {
 /// GroupNorm group (`per_group` channels, which the epilogue needs whole), or nowhere (`cout`).
 pub fn channel_split(cout: usize, per_group: usize) -> usize {
     let mid = (cout / 2).next_multiple_of(BLOCK);
-    if mid < cout && mid.is_multiple_of(per_group.max(1)) {
+    if 0 < mid && mid < cout && mid.is_multiple_of(per_group.max(1)) {
         mid
     } else {
         cout
@@ -172,6 +181,11 @@ pub fn packed_channels<'a>(op: &Conv1d, packed: &'a [f32], ch: Range<usize>) -> 
     &packed[ch.start / BLOCK * row..ch.end.div_ceil(BLOCK) * row]
 }
 
+/// Whether `ch` is all of `0..cout`, or one side of `split`.
+fn is_part(ch: &Range<usize>, cout: usize, split: usize) -> bool {
+    (ch.start == 0 && (ch.end == split || ch.end == cout)) || (ch.start == split && ch.end == cout)
+}
+
 /// Channels per GroupNorm group of `op` (1 without GroupNorm).
 pub fn per_group(op: &Conv1d) -> usize {
     op.gn_mish.as_ref().map_or(1, |gn| op.cout / gn.groups)
@@ -183,8 +197,11 @@ pub fn conv1d(op: &Conv1d, rows: usize, inp: &Conv1dInputs, p: &Conv1dParams, y:
     unsafe { conv1d_channels(op, rows, inp, p, 0..op.cout, y.as_mut_ptr(), y.len(), y_layout, scratch) }
 }
 
-/// Output channels `ch` (of every row) of [`conv1d`]; `ch` starts at 0 or at
-/// [`channel_split`], so two threads can each run one part of an op.
+/// Output channels `ch` (of every row) of [`conv1d`]: all of them, or one side of
+/// [`channel_split`] (`0..split` or `split..cout`), so two threads can each run one part of an op.
+///
+/// # Panics
+/// If `ch` is not one of those, or an operand is too short.
 ///
 /// # Safety
 /// `y` must be valid for `y_len` floats, and no other thread may access channels `ch` of any
@@ -201,8 +218,7 @@ pub unsafe fn conv1d_channels(
     y_layout: SeqLayout,
     scratch: &mut [f32],
 ) {
-    assert!(ch.start == 0 || ch.start == channel_split(op.cout, per_group(op)), "conv1d: channels must start at 0 or at the split");
-    assert!(ch.start <= ch.end && ch.end <= op.cout);
+    assert!(is_part(&ch, op.cout, channel_split(op.cout, per_group(op))), "conv1d: channels {ch:?} are not a part of the split");
     if ch.is_empty() {
         return;
     }
@@ -219,11 +235,12 @@ pub unsafe fn conv1d_channels(
     let (t, s) = (op.t_out, op.stride);
     let first_tap = |x: &Last, j: usize| x.at(j / t, ((j % t) * s) as isize - op.pad as isize);
     let ra = Runs { x: a.data, len: op.k * op.cin_a, at: |j| first_tap(&a, j) };
-    let b_view = b.unwrap_or(Last { data: &[], c: 0, t: 0, pad: 0 });
-    let rb = Runs { x: b_view.data, len: op.k * op.cin_b, at: |j| if b.is_some() { first_tap(&b_view, j) } else { 0 } };
+    // Without a second input, a view of nothing: every column's run of it is empty, at 0.
+    let b = b.unwrap_or(Last { data: &[], c: 0, t: 0, pad: 0 });
+    let rb = Runs { x: b.data, len: op.k * op.cin_b, at: |j| first_tap(&b, j) };
     let epi = Epilogue {
         bias: p.bias,
-        gn: op.gn_mish.as_ref().zip(p.gn).map(|(gn, (gamma, beta))| (op.cout / gn.groups, gn.eps, gamma, beta)),
+        gn: op.gn_mish.as_ref().zip(p.gn).map(|(gn, (gamma, beta))| (per_group(op), gn.eps, gamma, beta)),
         film: op.film.zip(inp.film),
         residual: inp.residual,
     };
@@ -231,13 +248,14 @@ pub unsafe fn conv1d_channels(
     // SAFETY: passed on from the caller (channels `ch` of `y` are this thread's).
     unsafe {
         with_output(rows, op.cout, t, ch, y, y_len, y_layout, scratch, &epi, |out, len, at| {
-            skinny_gemm::gemm_columns(Kernel::best(), p.packed, op.cout, blocks, rows * t, &ra, &rb, out, len, |j| at(j / t, j % t));
+            skinny_gemm::gemm_columns(p.kernel, p.packed, op.cout, blocks, rows * t, &ra, &rb, out, len, |j| at(j / t, j % t));
         })
     }
 }
 
-/// Runs `gemm(out, out_len, at)`, which writes channels `ch` of every row and time (`at(r, t)` is
-/// the offset of time `t` of row `r`, channel 0) into a channels-last output, then the epilogue:
+/// Runs `gemm(out, out_len, at)`, which writes the 32-channel blocks covering `ch` (exactly `ch`,
+/// as [`is_part`] has it) of every row and time (`at(r, t)` is the offset of time `t` of row `r`,
+/// channel 0) into a channels-last output, then the epilogue:
 /// straight into `y` if it is channels-last, else into a copy in `scratch` that is then
 /// transposed into `y`.
 ///
@@ -486,24 +504,24 @@ pub fn scratch_len_transposed(op: &ConvTranspose1d, rows: usize) -> usize {
     stage_len(rows, op.cin, op.t_in, pad_needed_transposed(op)) + rows * op.t_out * op.cout + 4 * op.cout
 }
 
-/// `y = conv_transpose(x, w) + b` for all `rows`, `y` in `y_layout`; `packed` from [`pack_transposed`].
-#[allow(clippy::too_many_arguments)]
+/// `y = conv_transpose(x, w) + b` for all `rows`, `y` in `y_layout`.
 pub fn conv_transpose1d(
     op: &ConvTranspose1d,
     rows: usize,
     x: Seq,
-    packed: &[f32],
-    bias: &[f32],
+    p: &TransposedParams,
     y: &mut [f32],
     y_layout: SeqLayout,
     scratch: &mut [f32],
 ) {
     // SAFETY: `y` is borrowed mutably for the call.
-    unsafe { conv_transpose1d_channels(op, rows, x, packed, bias, 0..op.cout, y.as_mut_ptr(), y.len(), y_layout, scratch) }
+    unsafe { conv_transpose1d_channels(op, rows, x, p, 0..op.cout, y.as_mut_ptr(), y.len(), y_layout, scratch) }
 }
 
-/// Output channels `ch` of [`conv_transpose1d`] (`ch` starts at 0 or at
-/// `channel_split(cout, 1)`).
+/// Output channels `ch` of [`conv_transpose1d`]: all, or one side of `channel_split(cout, 1)`.
+///
+/// # Panics
+/// If `ch` is not one of those, or an operand is too short.
 ///
 /// # Safety
 /// As for [`conv1d_channels`].
@@ -512,21 +530,19 @@ pub unsafe fn conv_transpose1d_channels(
     op: &ConvTranspose1d,
     rows: usize,
     x: Seq,
-    packed: &[f32],
-    bias: &[f32],
+    p: &TransposedParams,
     ch: Range<usize>,
     y: *mut f32,
     y_len: usize,
     y_layout: SeqLayout,
     scratch: &mut [f32],
 ) {
-    assert!(ch.start == 0 || ch.start == channel_split(op.cout, 1), "conv_transpose1d: channels must start at 0 or at the split");
-    assert!(ch.start <= ch.end && ch.end <= op.cout);
+    assert!(is_part(&ch, op.cout, channel_split(op.cout, 1)), "conv_transpose1d: channels {ch:?} are not a part of the split");
     if ch.is_empty() {
         return;
     }
     let (x, scratch) = channels_last(x, op.cin, op.t_in, rows, pad_needed_transposed(op), scratch);
-    let epi = Epilogue { bias, gn: None, film: None, residual: None };
+    let epi = Epilogue { bias: p.bias, gn: None, film: None, residual: None };
     let blocks = ch.start / BLOCK..ch.end.div_ceil(BLOCK);
     // SAFETY: passed on from the caller.
     unsafe {
@@ -534,23 +550,12 @@ pub unsafe fn conv_transpose1d_channels(
             let mut w0 = 0;
             for ph in phases(op) {
                 let kk = ph.taps * op.cin;
-                let w = &packed[w0..];
+                let w = &p.packed[w0..];
                 w0 += skinny_gemm::blocked_len(op.cout, kk, BLOCK);
                 let q = ph.outputs;
                 let runs = Runs { x: x.data, len: kk, at: |j| if kk == 0 { 0 } else { x.at(j / q, (j % q) as isize + ph.shift) } };
                 let output = |j: usize| at(j / q, (j % q) * op.stride + ph.phase);
-                skinny_gemm::gemm_columns(
-                    Kernel::best(),
-                    w,
-                    op.cout,
-                    blocks.clone(),
-                    rows * q,
-                    &runs,
-                    &skinny_gemm::no_runs(),
-                    out,
-                    len,
-                    output,
-                );
+                skinny_gemm::gemm_columns(p.kernel, w, op.cout, blocks.clone(), rows * q, &runs, &skinny_gemm::no_runs(), out, len, output);
             }
         })
     }
@@ -669,6 +674,8 @@ mod tests {
             (6, 2, 64, 8, 3, 1, 1, 8, true),
             (6, 2, 128, 4, 3, 1, 1, 8, true),
             (3, 0, 256, 2, 3, 1, 1, 8, true),
+            // Groups of 24 channels, split at 96.
+            (6, 2, 192, 4, 3, 1, 1, 8, true),
         ];
         for &(cin_a, cin_b, cout, t_in, k, stride, pad, groups, full) in &cases {
             let t_out = (t_in + 2 * pad - k) / stride + 1;
@@ -697,9 +704,11 @@ mod tests {
                 let (t_row, cond, res) = (values(cout + 3, 7), values(2 * (cout + 3), 8), values(rows * cout * t_out, 9));
                 let film = Film { t_row: &t_row, cond: &cond, width: cout + 3, samples_per_scene: 3, first_row: 1 };
                 let packed = pack(&op, &w);
-                let p = Conv1dParams { packed: &packed, bias: &bias, gn: full.then_some((gamma.as_slice(), beta.as_slice())) };
+                let gn = full.then_some((gamma.as_slice(), beta.as_slice()));
+                let p = Conv1dParams { packed: &packed, bias: &bias, gn, kernel: Kernel::Portable };
                 let want = reference(&op, rows, &a, &b, &w, &p, full.then_some(&film), full.then_some(res.as_slice()));
-                for (li, lo) in layouts(pad_needed(&op)) {
+                for ((li, lo), kernel) in layouts(pad_needed(&op)).into_iter().flat_map(|l| kernels().map(move |k| (l, k))) {
+                    let p = Conv1dParams { kernel, ..p };
                     let (ax, bx, rx) = (
                         to_layout(&a, rows, cin_a, t_in, li),
                         to_layout(&b, rows, cin_b, t_in, li),
@@ -714,7 +723,7 @@ mod tests {
                     let mut y = vec![0f32; rows * lo.row_len(cout, t_out)];
                     let mut scratch = vec![0f32; scratch_len(&op, rows)];
                     conv1d(&op, rows, &inp, &p, &mut y, lo, &mut scratch);
-                    let case = format!("{cin_a}+{cin_b}->{cout} k{k} s{stride} rows {rows} {li:?}->{lo:?}");
+                    let case = format!("{cin_a}+{cin_b}->{cout} k{k} s{stride} rows {rows} {li:?}->{lo:?} {kernel:?}");
                     for r in 0..rows {
                         for c in 0..cout {
                             for tt in 0..t_out {
@@ -728,7 +737,7 @@ mod tests {
                     assert!(pads_zero, "{case}: a zero row was written");
                     // The two parts of a split op, run one after the other, give the same floats.
                     let mid = channel_split(cout, per_group(&op));
-                    assert!(mid < cout || ![64, 128, 256].contains(&cout), "case ->{cout}: not split");
+                    assert!(mid < cout || ![64, 128, 192, 256].contains(&cout), "case ->{cout}: not split");
                     let mut halves = vec![0f32; y.len()];
                     for ch in [0..mid, mid..cout] {
                         // SAFETY: `halves` holds every row, and nothing else touches it.
@@ -738,6 +747,42 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    #[should_panic(expected = "not a part of the split")]
+    fn a_channel_range_off_the_split_is_refused() {
+        // 64 channels split at 32: 0..40 would have the GEMM write all of block 1.
+        let op = Conv1d {
+            input: 0,
+            input_b: None,
+            cin_a: 3,
+            cin_b: 0,
+            output: 1,
+            weight: 0,
+            bias: 1,
+            cout: 64,
+            t_in: 4,
+            t_out: 4,
+            k: 3,
+            stride: 1,
+            pad: 1,
+            gn_mish: None,
+            film: None,
+            residual: None,
+        };
+        let (x, w, bias) = (values(3 * 4, 1), values(64 * 3 * 3, 2), values(64, 3));
+        let packed = pack(&op, &w);
+        let p = Conv1dParams { packed: &packed, bias: &bias, gn: None, kernel: Kernel::Portable };
+        let inp = Conv1dInputs { a: Seq { data: &x, layout: SeqLayout::ChannelsFirst }, b: None, residual: None, film: None };
+        let (mut y, mut scratch) = (vec![0f32; 64 * 4], vec![0f32; scratch_len(&op, 1)]);
+        // SAFETY: `y` holds the row, and nothing else touches it.
+        unsafe { conv1d_channels(&op, 1, &inp, &p, 0..40, y.as_mut_ptr(), y.len(), SeqLayout::ChannelsFirst, &mut scratch) };
+    }
+
+    /// The GEMM kernels this CPU runs.
+    fn kernels() -> impl Iterator<Item = Kernel> {
+        [Kernel::Portable, Kernel::Avx512].into_iter().filter(|&k| k == Kernel::Portable || skinny_gemm::available())
     }
 
     /// Whether float `i` of a `layout` buffer is one of the activation's (not a zero row).
@@ -774,42 +819,30 @@ mod tests {
                 }
             }
             let packed = pack_transposed(&op, &w);
-            for (li, lo) in layouts(pad_needed_transposed(&op)) {
+            for ((li, lo), kernel) in layouts(pad_needed_transposed(&op)).into_iter().flat_map(|l| kernels().map(move |k| (l, k))) {
+                let p = TransposedParams { packed: &packed, bias: &b, kernel };
+                let case = format!("{cin}->{cout} k{k} s{s} {li:?}->{lo:?} {kernel:?}");
                 let xl = to_layout(&x, rows, cin, t_in, li);
                 let mut y = vec![0f32; rows * lo.row_len(cout, t_out)];
                 let mut scratch = vec![0f32; scratch_len_transposed(&op, rows)];
-                conv_transpose1d(&op, rows, Seq { data: &xl, layout: li }, &packed, &b, &mut y, lo, &mut scratch);
+                conv_transpose1d(&op, rows, Seq { data: &xl, layout: li }, &p, &mut y, lo, &mut scratch);
                 let mid = channel_split(cout, 1);
                 let mut halves = vec![0f32; y.len()];
                 for ch in [0..mid, mid..cout] {
+                    let (x, out) = (Seq { data: &xl, layout: li }, halves.as_mut_ptr());
                     // SAFETY: `halves` holds every row, and nothing else touches it.
-                    unsafe {
-                        conv_transpose1d_channels(
-                            &op,
-                            rows,
-                            Seq { data: &xl, layout: li },
-                            &packed,
-                            &b,
-                            ch,
-                            halves.as_mut_ptr(),
-                            halves.len(),
-                            lo,
-                            &mut scratch,
-                        )
-                    };
+                    unsafe { conv_transpose1d_channels(&op, rows, x, &p, ch, out, halves.len(), lo, &mut scratch) };
                 }
-                assert_eq!(halves, y, "{cin}->{cout} k{k} s{s}: split at {mid}");
+                assert_eq!(halves, y, "{case}: split at {mid}");
                 for r in 0..rows {
                     for c in 0..cout {
                         for tt in 0..t_out {
                             let (got, w) = (y[index(lo, cout, t_out, r, c, tt)] as f64, want[(r * cout + c) * t_out + tt]);
-                            assert!(
-                                (got - w).abs() <= 1e-5 * w.abs().max(1.0),
-                                "{cin}->{cout} k{k} s{s} {li:?}->{lo:?} ({r},{c},{tt}): {got} vs {w}"
-                            );
+                            assert!((got - w).abs() <= 1e-5 * w.abs().max(1.0), "{case} ({r},{c},{tt}): {got} vs {w}");
                         }
                     }
                 }
+                assert!(y.iter().enumerate().all(|(i, &v)| interior(i, cout, t_out, lo) || v == 0.0), "{case}: a zero row was written");
             }
         }
     }

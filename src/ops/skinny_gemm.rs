@@ -121,9 +121,13 @@ pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: F
     let kk = a.len + b.len;
     assert!(blocks.end <= m.div_ceil(BLOCK) && w.len() >= blocks.end * kk * BLOCK, "skinny gemm: packed weights too small");
     let ch_end = m.min(blocks.end * BLOCK);
+    let within = |start: usize, len: usize, end: usize| start.checked_add(len).is_some_and(|e| e <= end);
     for j in 0..n {
-        assert!(a.start(j) + a.len <= a.x.len() && b.start(j) + b.len <= b.x.len(), "skinny gemm: column {j} reads past its input");
-        assert!(out(j) + ch_end <= y_len, "skinny gemm: column {j} writes past the output");
+        assert!(
+            within(a.start(j), a.len, a.x.len()) && within(b.start(j), b.len, b.x.len()),
+            "skinny gemm: column {j} reads past its input"
+        );
+        assert!(within(out(j), ch_end, y_len), "skinny gemm: column {j} writes past the output");
     }
     // Columns per pass, balanced: 10 = one pass of 10 rather than 6 + 4.
     let step = if n == 0 { 1 } else { n.div_ceil(n.div_ceil(MAX_COLS)) };
@@ -250,7 +254,8 @@ mod avx512 {
             // SAFETY: the column's `lanes` outputs are writable; masked lanes are not touched.
             unsafe {
                 _mm512_mask_storeu_ps(y, m0, a[0]);
-                _mm512_mask_storeu_ps(y.add(L), m1, a[1]);
+                // (`wrapping_add`: with `lanes ≤ 16` this address may lie past the output.)
+                _mm512_mask_storeu_ps(y.wrapping_add(L), m1, a[1]);
             }
         }
     }
