@@ -141,8 +141,13 @@ pub struct CpuBackend {
 }
 
 /// Per buffer, its CPU layout: the U-Net's activations (every buffer that only the step's
-/// Conv1d and ConvTranspose1d ops write and read) channels-last with the zero rows the widest
-/// tap needs, everything else (the sample, ε̂, the encoder's maps) as the plan lays it out.
+/// Conv1d and ConvTranspose1d ops write and read, and that is none of the plan's named buffers)
+/// channels-last with the zero rows the widest tap needs; everything else (the sample, ε̂, the
+/// encoder's maps, what the caller reads) as the plan lays it out.
+///
+/// # Panics
+/// If a convolution reads a channels-last buffer with another `[C, T]` than it was written with
+/// (a reshape, which the channels-last layout cannot express; the U-Net builder emits none).
 fn step_layouts(plan: &Plan) -> Vec<SeqLayout> {
     let is_conv = |op: &Op| matches!(op, Op::Conv1d(_) | Op::ConvTranspose1d(_));
     let pad = plan
