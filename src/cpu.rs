@@ -149,7 +149,7 @@ pub struct CpuBackend {
 /// If a convolution reads a channels-last buffer with another `[C, T]` than it was written with
 /// (a reshape, which the channels-last layout cannot express; the U-Net builder emits none).
 fn step_layouts(plan: &Plan) -> Vec<SeqLayout> {
-    let is_conv = |op: &Op| matches!(op, Op::Conv1d(_) | Op::ConvTranspose1d(_));
+    let is_conv = |op: &Op| conv_output(op).is_some();
     let pad = plan
         .step
         .iter()
@@ -177,13 +177,7 @@ fn step_layouts(plan: &Plan) -> Vec<SeqLayout> {
         last[id] = false;
     }
     // A channels-last buffer is read with the shape it was written with (a reshape would not be).
-    let shape = |id: usize| {
-        plan.step.iter().find_map(|op| match op {
-            Op::Conv1d(c) if c.output == id => Some((c.cout, c.t_out)),
-            Op::ConvTranspose1d(c) if c.output == id => Some((c.cout, c.t_out)),
-            _ => None,
-        })
-    };
+    let shape = |id: usize| plan.step.iter().filter_map(conv_output).find(|o| o.0 == id).map(|(_, c, t)| (c, t));
     for op in &plan.step {
         let reads: Vec<(usize, usize, usize)> = match op {
             Op::Conv1d(c) => {
@@ -202,6 +196,15 @@ fn step_layouts(plan: &Plan) -> Vec<SeqLayout> {
         }
     }
     last.iter().map(|&l| if l { SeqLayout::ChannelsLast { pad } } else { SeqLayout::ChannelsFirst }).collect()
+}
+
+/// A 1-D convolution's output: `(buffer, channels, time steps)`; `None` for other ops.
+fn conv_output(op: &Op) -> Option<(usize, usize, usize)> {
+    match op {
+        Op::Conv1d(c) => Some((c.output, c.cout, c.t_out)),
+        Op::ConvTranspose1d(c) => Some((c.output, c.cout, c.t_out)),
+        _ => None,
+    }
 }
 
 fn scratch_len(op: &Op, rows: usize, threads: usize) -> usize {
@@ -382,15 +385,15 @@ fn denoise_team(
     let _poison = PoisonOnPanic(barrier);
     let mut first_eps = first_eps;
     let ops = &sh.plan.step;
-    // The members' channels of a convolution; member 0 runs any other op alone.
+    // This member's output channels of a convolution; member 0 runs any other op alone.
     let part = |cout: usize, mid: usize| if member == 0 { 0..mid } else { mid..cout };
+    let conv_part = |c: &Conv1d| part(c.cout, conv1d::channel_split(c.cout, conv1d::per_group(c)));
+    let transposed_part = |c: &ConvTranspose1d| part(c.cout, conv1d::channel_split(c.cout, 1));
     // The packed weights this member reads for an op (prefetched while it waits for the op before;
     // all of a transposed convolution's, whose phases interleave the two members' parts).
     let mine = |op: &Op| -> &[f32] {
         match op {
-            Op::Conv1d(c) => {
-                conv1d::packed_channels(c, packed(sh, c.weight), part(c.cout, conv1d::channel_split(c.cout, conv1d::per_group(c))))
-            }
+            Op::Conv1d(c) => conv1d::packed_channels(c, packed(sh, c.weight), conv_part(c)),
             Op::ConvTranspose1d(c) => packed(sh, c.weight),
             _ => &[],
         }
@@ -405,7 +408,7 @@ fn denoise_team(
             };
             match op {
                 Op::Conv1d(c) => {
-                    let ch = part(c.cout, conv1d::channel_split(c.cout, conv1d::per_group(c)));
+                    let ch = conv_part(c);
                     if !ch.is_empty() {
                         let (inputs, params) = conv1d_args(sh, c, &bufs, &ctx);
                         // SAFETY: the members read and write only their own channels of the
@@ -415,7 +418,7 @@ fn denoise_team(
                     }
                 }
                 Op::ConvTranspose1d(c) => {
-                    let ch = part(c.cout, conv1d::channel_split(c.cout, 1));
+                    let ch = transposed_part(c);
                     if !ch.is_empty() {
                         let x = Seq { data: bufs.get(c.input), layout: sh.layouts[c.input] };
                         // SAFETY: as for the Conv1d above.
@@ -458,12 +461,7 @@ impl CpuBackend {
         let placement = cpu_arena::place_encoder(plan);
         let layouts = step_layouts(plan);
         let mut row_lens: Vec<usize> = plan.buffers.iter().map(|b| b.len).collect();
-        for op in &plan.step {
-            let (id, c, t) = match op {
-                Op::Conv1d(c) => (c.output, c.cout, c.t_out),
-                Op::ConvTranspose1d(c) => (c.output, c.cout, c.t_out),
-                _ => continue,
-            };
+        for (id, c, t) in plan.step.iter().filter_map(conv_output) {
             assert_eq!(plan.buffers[id].len, c * t, "step buffer {id}: length is not channels × time");
             row_lens[id] = layouts[id].row_len(c, t);
         }

@@ -67,7 +67,7 @@ fn channels_last<'s>(x: Seq<'s>, c: usize, t: usize, rows: usize, pad: usize, sc
             return (Last { data: &x.data[..rows * (t + 2 * have) * c], c, t, pad: have }, scratch);
         }
     }
-    let (copy, rest) = scratch.split_at_mut(rows * (t + 2 * pad) * c);
+    let (copy, rest) = scratch.split_at_mut(stage_len(rows, c, t, pad));
     copy.fill(0.0);
     for r in 0..rows {
         for tt in 0..t {
@@ -90,7 +90,7 @@ fn index(layout: SeqLayout, channels: usize, len: usize, r: usize, c: usize, t: 
 
 /// Scratch floats for copying `x` channels-last if it is not ([`channels_last`]).
 fn stage_len(rows: usize, c: usize, t: usize, pad: usize) -> usize {
-    rows * (t + 2 * pad) * c
+    rows * SeqLayout::ChannelsLast { pad }.row_len(c, t)
 }
 
 /// The FiLM bias of one step: `table_t[t]` plus the scene's condition terms.
