@@ -10,8 +10,10 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::config::ModelConfig;
+use crate::cpu::CpuOptions;
 use crate::error::Result;
 use crate::noise::Noise;
+use crate::ops::skinny_gemm::Precision;
 use crate::plan::Plan;
 use crate::predictor::{BackendChoice, PredictOptions, Predictor};
 use crate::rng;
@@ -20,6 +22,9 @@ use crate::weights::WeightSource;
 #[derive(Clone, Debug)]
 pub struct BenchOptions {
     pub backends: Vec<BackendChoice>,
+    /// How the CPU backend stores the denoiser's weights: each is its own row; the other
+    /// backends run f32 only.
+    pub denoiser_weights: Vec<Precision>,
     pub presets: Vec<String>,
     pub samples: Vec<usize>,
     pub steps: Vec<usize>,
@@ -152,15 +157,19 @@ const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
 
 /// Runs every configuration; one predictor per (backend, preset), built for the largest K.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
-    let total = opts.backends.len() * opts.presets.len() * opts.samples.len() * opts.steps.len();
+    let engines: Vec<(BackendChoice, Precision)> = (opts.backends.iter())
+        .flat_map(|&b| opts.denoiser_weights.iter().filter(move |&&w| b == BackendChoice::Cpu || w == Precision::F32).map(move |&w| (b, w)))
+        .collect();
+    let total = engines.len() * opts.presets.len() * opts.samples.len() * opts.steps.len();
     let bar = crate::dataset::progress_bar(opts.progress, total as u64, "bench");
     let mut rows = Vec::new();
     let max_k = opts.samples.iter().copied().max().unwrap_or(1);
-    for &backend in &opts.backends {
+    for &(backend, weights) in &engines {
         for preset in &opts.presets {
             let cfg = ModelConfig::preset(preset)?;
             let source = WeightSource::init(0);
-            let mut p = Predictor::from_source(cfg.clone(), &source, false, backend, max_k)?;
+            let cpu = CpuOptions { denoiser_weights: weights };
+            let mut p = Predictor::from_source_with(cfg.clone(), &source, false, backend, max_k, cpu)?;
             // The peer reads the very same weights from a file.
             let weights_file = std::env::temp_dir().join(format!("topodiffuser-bench-{preset}-{}.safetensors", std::process::id()));
             if opts.peer.is_some() {

@@ -23,7 +23,7 @@ use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
 use crate::ops::conv1d::{self, Seq, SeqLayout};
-use crate::ops::skinny_gemm::Kernel;
+use crate::ops::skinny_gemm::{Kernel, Packed, PackedBuf, Precision};
 use crate::ops::{conv2d, conv2d_direct, conv_transpose, linear, trajectory};
 use crate::plan::{Conv1d, ConvTranspose1d, Extent, Op, Plan};
 
@@ -115,11 +115,21 @@ impl<'a> Bufs<'a> {
 struct Shared<'a> {
     plan: &'a Plan,
     /// Per parameter: the weights packed for the CPU kernels (the encoder's Conv2d for the
-    /// direct AVX-512 kernel when the CPU runs it; the denoiser's Conv1d and ConvTranspose1d for
-    /// the skinny GEMM, always).
-    packed: &'a [Option<Vec<f32>>],
+    /// direct AVX-512 kernel when the CPU runs it, f32; the denoiser's Conv1d and ConvTranspose1d
+    /// for the skinny GEMM, always, in [`CpuOptions::denoiser_weights`]).
+    packed: &'a [Option<PackedBuf>],
     /// Per buffer, how the CPU lays it out ([`step_layouts`]).
     layouts: &'a [SeqLayout],
+}
+
+/// How the CPU executor is set up at load.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CpuOptions {
+    /// How the denoiser's convolution weights are stored. [`Precision::F32`] (the default)
+    /// computes what the model defines; [`Precision::F16`] rounds them to half floats (the
+    /// products and sums stay f32), which halves the bytes a denoising step streams, at a
+    /// deviation from f32 that `tests/cpu_f16_weights.rs` bounds. The encoder stays f32.
+    pub denoiser_weights: Precision,
 }
 
 pub struct CpuBackend {
@@ -132,7 +142,8 @@ pub struct CpuBackend {
     scratch: [Vec<f32>; 2],
     /// ε̂ of the first step, `[max_rows, 2, T]`.
     first_eps: Vec<f32>,
-    packed: Vec<Option<Vec<f32>>>,
+    packed: Vec<Option<PackedBuf>>,
+    options: CpuOptions,
     layouts: Vec<SeqLayout>,
     /// Per buffer, floats per denoiser row (per-row buffers; in their CPU layout) or in all (fixed).
     row_lens: Vec<usize>,
@@ -227,7 +238,11 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
     match op {
         Op::Conv2d(c) => {
             let res = c.residual.map(|r| bufs.get(r));
-            conv2d::conv2d(c, bufs.get(c.input), p(c.weight), sh.packed[c.weight].as_deref(), p(c.bias), res, y, scratch, threads);
+            let packed = sh.packed[c.weight].as_ref().map(|w| match w {
+                PackedBuf::F32(w) => w.as_slice(),
+                PackedBuf::F16(_) => unreachable!("the encoder's weights are packed as f32"),
+            });
+            conv2d::conv2d(c, bufs.get(c.input), p(c.weight), packed, p(c.bias), res, y, scratch, threads);
         }
         Op::ConvTranspose2d(c) => {
             let add = c.add.map(|r| bufs.get(r));
@@ -252,8 +267,8 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
 }
 
 /// The packed weight of a denoiser op.
-fn packed<'b>(sh: &Shared<'b>, weight: usize) -> &'b [f32] {
-    sh.packed[weight].as_deref().expect("the denoiser's weights are packed at load")
+fn packed<'b>(sh: &Shared<'b>, weight: usize) -> Packed<'b> {
+    sh.packed[weight].as_ref().expect("the denoiser's weights are packed at load").as_packed()
 }
 
 /// A ConvTranspose1d's parameters.
@@ -333,13 +348,13 @@ impl SpinBarrier {
     /// Returns once both threads have called it; what either wrote before is visible after.
     /// While it waits, it asks for `ahead` (the weights its thread reads next) line by line, into
     /// L2: the waiting is otherwise lost, and the weights come from L3 once per step.
-    fn wait(&self, ahead: &[f32]) {
+    fn wait(&self, ahead: &[u8]) {
         let generation = self.generation.load(Ordering::Acquire);
         if self.arrived.fetch_add(1, Ordering::AcqRel) == 1 {
             self.arrived.store(0, Ordering::Relaxed);
             self.generation.store(generation + 1, Ordering::Release);
         } else {
-            let mut lines = ahead.chunks(16);
+            let mut lines = ahead.chunks(64);
             while self.generation.load(Ordering::Acquire) == generation {
                 assert!(!self.poisoned.load(Ordering::Relaxed), "the other denoising team member panicked");
                 match lines.next() {
@@ -391,10 +406,10 @@ fn denoise_team(
     let transposed_part = |c: &ConvTranspose1d| part(c.cout, conv1d::channel_split(c.cout, 1));
     // The packed weights this member reads for an op (prefetched while it waits for the op before;
     // all of a transposed convolution's, whose phases interleave the two members' parts).
-    let mine = |op: &Op| -> &[f32] {
+    let mine = |op: &Op| -> &[u8] {
         match op {
-            Op::Conv1d(c) => conv1d::packed_channels(c, packed(sh, c.weight), conv_part(c)),
-            Op::ConvTranspose1d(c) => packed(sh, c.weight),
+            Op::Conv1d(c) => conv1d::packed_channels(c, packed(sh, c.weight), conv_part(c)).bytes(),
+            Op::ConvTranspose1d(c) => packed(sh, c.weight).bytes(),
             _ => &[],
         }
     };
@@ -451,8 +466,14 @@ fn denoise_team(
 }
 
 impl CpuBackend {
-    /// Allocates every activation buffer and the scratch for up to `max_rows` denoiser rows.
+    /// Allocates every activation buffer and the scratch for up to `max_rows` denoiser rows, and
+    /// packs the weights; the default [`CpuOptions`].
     pub fn new(plan: &Plan, max_rows: usize) -> Self {
+        Self::with_options(plan, max_rows, CpuOptions::default())
+    }
+
+    /// [`CpuBackend::new`] with `options`.
+    pub fn with_options(plan: &Plan, max_rows: usize, options: CpuOptions) -> Self {
         let threads = rayon::current_num_threads().max(1);
         for op in &plan.step {
             // The row split hands each part only its rows of the per-row buffers.
@@ -482,20 +503,21 @@ impl CpuBackend {
         if conv2d_direct::available() {
             for op in &plan.encoder {
                 if let Op::Conv2d(c) = op {
-                    packed[c.weight] = Some(conv2d_direct::pack(c, &plan.params[c.weight].data));
+                    packed[c.weight] = Some(PackedBuf::F32(conv2d_direct::pack(c, &plan.params[c.weight].data)));
                 }
             }
         }
         for op in &plan.step {
-            match op {
-                Op::Conv1d(c) => packed[c.weight] = Some(conv1d::pack(c, &plan.params[c.weight].data)),
-                Op::ConvTranspose1d(c) => packed[c.weight] = Some(conv1d::pack_transposed(c, &plan.params[c.weight].data)),
-                _ => {}
-            }
+            let w = match op {
+                Op::Conv1d(c) => (c.weight, conv1d::pack(c, &plan.params[c.weight].data)),
+                Op::ConvTranspose1d(c) => (c.weight, conv1d::pack_transposed(c, &plan.params[c.weight].data)),
+                _ => continue,
+            };
+            packed[w.0] = Some(PackedBuf::new(w.1, options.denoiser_weights));
         }
         let first_eps = vec![0f32; max_rows * 2 * plan.waypoints];
         let scratch = [vec![0f32; len], vec![0f32; step_len]];
-        CpuBackend { bufs, arena, placement, scratch, first_eps, packed, layouts, row_lens, max_rows, threads }
+        CpuBackend { bufs, arena, placement, scratch, first_eps, packed, options, layouts, row_lens, max_rows, threads }
     }
 }
 
@@ -512,7 +534,10 @@ fn whole<'a>(plan: &Plan, bufs: &'a mut [Vec<f32>], placement: &Placement, arena
 
 impl Backend for CpuBackend {
     fn name(&self) -> String {
-        format!("cpu ({} threads)", self.threads)
+        match self.options.denoiser_weights {
+            Precision::F32 => format!("cpu ({} threads)", self.threads),
+            Precision::F16 => format!("cpu ({} threads, f16 denoiser weights)", self.threads),
+        }
     }
 
     fn max_rows(&self) -> usize {

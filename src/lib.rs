@@ -30,6 +30,8 @@ pub mod weights;
 pub mod xy_csv;
 
 pub use config::ModelConfig;
+pub use cpu::CpuOptions;
 pub use error::{Error, Result};
 pub use noise::Noise;
+pub use ops::skinny_gemm::Precision;
 pub use predictor::{BackendChoice, PredictOptions, Prediction, Predictor};

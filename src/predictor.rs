@@ -4,10 +4,11 @@ use std::path::Path;
 
 use crate::backend::{Backend, Request, StageTimes};
 use crate::config::ModelConfig;
-use crate::cpu::CpuBackend;
+use crate::cpu::{CpuBackend, CpuOptions};
 use crate::error::{Error, Result};
 use crate::model::{self, sampler::Schedule};
 use crate::noise::Noise;
+use crate::ops::skinny_gemm::Precision;
 use crate::plan::Plan;
 use crate::weights::{TensorFile, WeightSource};
 
@@ -100,10 +101,16 @@ fn to_rows_last(x: &[f32], rows: usize, t: usize) -> Vec<f32> {
 impl Predictor {
     /// Loads a weights file; `preset` is needed only for files without config metadata.
     pub fn load(path: &Path, preset: Option<&str>, backend: BackendChoice, max_samples: usize) -> Result<Self> {
+        Self::load_with(path, preset, backend, max_samples, CpuOptions::default())
+    }
+
+    /// [`Predictor::load`] with the CPU executor's options (only with [`BackendChoice::Cpu`] where
+    /// they are not the default: another backend would not honour them).
+    pub fn load_with(path: &Path, preset: Option<&str>, backend: BackendChoice, max_samples: usize, cpu: CpuOptions) -> Result<Self> {
         let file = TensorFile::open(path)?;
         let config = file.config(preset)?;
         let trained = file.trained();
-        Self::from_source(config, &WeightSource::file(file), trained, backend, max_samples)
+        Self::from_source_with(config, &WeightSource::file(file), trained, backend, max_samples, cpu)
     }
 
     /// Builds the plan from any weight source and sets up the executor for up to `max_samples` rows.
@@ -114,6 +121,24 @@ impl Predictor {
         backend: BackendChoice,
         max_samples: usize,
     ) -> Result<Self> {
+        Self::from_source_with(config, source, trained, backend, max_samples, CpuOptions::default())
+    }
+
+    /// [`Predictor::from_source`] with the CPU executor's options, as for [`Predictor::load_with`].
+    pub fn from_source_with(
+        config: ModelConfig,
+        source: &WeightSource,
+        trained: bool,
+        backend: BackendChoice,
+        max_samples: usize,
+        cpu: CpuOptions,
+    ) -> Result<Self> {
+        if cpu.denoiser_weights != Precision::F32 && backend != BackendChoice::Cpu {
+            return Err(Error::arg(
+                "denoiser-weights",
+                format!("{} denoiser weights are an option of the CPU backend; choose backend cpu (got {backend:?})", cpu.denoiser_weights),
+            ));
+        }
         if max_samples == 0 {
             return Err(Error::arg("samples", "K must be at least 1"));
         }
@@ -122,7 +147,7 @@ impl Predictor {
         // The MTP head always fills its M rows; requests then keep the K most probable.
         let max_samples = plan.mtp.as_ref().map_or(max_samples, |m| m.modes);
         let backend: Box<dyn Backend> = match backend {
-            BackendChoice::Cpu => Box::new(CpuBackend::new(&plan, max_samples)),
+            BackendChoice::Cpu => Box::new(CpuBackend::with_options(&plan, max_samples, cpu)),
             BackendChoice::Gpu => Box::new(crate::gpu::GpuBackend::new(&plan, max_samples)?),
             BackendChoice::Auto => match crate::gpu::auto_backend(&plan, max_samples) {
                 Some(gpu) => Box::new(gpu),

@@ -7,12 +7,13 @@
 //! Warm repetitions keep an op's weights and input in cache, so ops run faster here than inside
 //! a real prediction: the denoiser's ≈ 9 MB of weights stream through once per step there, and
 //! each encoder op reads an input the previous op left in L3 or memory (≈ 1.3–1.5× the warm time
-//! for the paper encoder; docs/PERFORMANCE.md). `TOP=N` prints N ops per table (default 15).
+//! for the paper encoder; docs/PERFORMANCE.md). `TOP=N` prints N ops per table (default 15);
+//! `WEIGHTS=f16` stores the denoiser's weights as the executor's `CpuOptions` would.
 
 use std::time::Instant;
 
 use topodiffuser::ops::conv1d::{Seq, SeqLayout};
-use topodiffuser::ops::skinny_gemm::Kernel;
+use topodiffuser::ops::skinny_gemm::{Kernel, PackedBuf, Precision};
 use topodiffuser::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear};
 use topodiffuser::plan::{Op, Plan};
 use topodiffuser::weights::WeightSource;
@@ -86,27 +87,28 @@ fn per_op_cpu_times() {
     // end (the paper U-Net's k3); the sample and ε̂ convs, which stage channels-first operands in
     // the executor, are timed the same way here (they are tiny).
     let film = plan.film.as_ref();
+    let precision: Precision = std::env::var("WEIGHTS").map_or(Precision::F32, |w| w.parse().expect("WEIGHTS: f32 or f16"));
     let last = SeqLayout::ChannelsLast { pad: 1 };
     let seq = Seq { data: &x, layout: last };
     let mut step = Vec::new();
     for op in &plan.step {
         let t = match op {
             Op::Conv1d(c) => {
-                let packed = conv1d::pack(c, p(c.weight));
+                let packed = PackedBuf::new(conv1d::pack(c, p(c.weight)), precision);
                 let film = c.film.zip(film).map(|(_, f)| conv1d::Film { t_row: &x, cond: &x, width: f.width, samples_per_scene: rows, first_row: 0 });
                 let inputs = conv1d::Conv1dInputs { a: seq, b: c.input_b.map(|_| seq), residual: c.residual.map(|_| seq), film };
                 let gn = c.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta)));
-                let params = conv1d::Conv1dParams { packed: &packed, bias: p(c.bias), gn, kernel: Kernel::best() };
+                let params = conv1d::Conv1dParams { packed: packed.as_packed(), bias: p(c.bias), gn, kernel: Kernel::best() };
                 best_of(50, || conv1d::conv1d(c, rows, &inputs, &params, &mut y, last, &mut scratch))
             }
             Op::ConvTranspose1d(c) => {
-                let packed = conv1d::pack_transposed(c, p(c.weight));
-                let params = conv1d::TransposedParams { packed: &packed, bias: p(c.bias), kernel: Kernel::best() };
+                let packed = PackedBuf::new(conv1d::pack_transposed(c, p(c.weight)), precision);
+                let params = conv1d::TransposedParams { packed: packed.as_packed(), bias: p(c.bias), kernel: Kernel::best() };
                 best_of(50, || conv1d::conv_transpose1d(c, rows, seq, &params, &mut y, last, &mut scratch))
             }
             _ => continue,
         };
         step.push((t, op.macs(rows), describe(op)));
     }
-    report(&format!("one denoiser step ({preset}, 1 thread, warm weights)"), rows, step);
+    report(&format!("one denoiser step ({preset}, 1 thread, warm {precision} weights)"), rows, step);
 }

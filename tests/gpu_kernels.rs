@@ -16,7 +16,7 @@ use std::sync::Arc;
 use topodiffuser::gpu::{test_context, GpuBackend, GpuContext, Stages};
 use topodiffuser::model::sampler::{Schedule, StepCoefs};
 use topodiffuser::ops::conv1d::{Seq, SeqLayout};
-use topodiffuser::ops::skinny_gemm::Kernel;
+use topodiffuser::ops::skinny_gemm::{Kernel, Packed};
 use topodiffuser::ops::{conv1d, conv2d, conv_transpose, linear, trajectory};
 use topodiffuser::plan::*;
 use topodiffuser::rng::{self, init_normals};
@@ -347,7 +347,7 @@ fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32) -> f32
     let inputs = conv1d::Conv1dInputs { a: first(&av), b: (c.cin_b > 0).then_some(first(&bv)), residual: c.res.then_some(first(&rv)), film };
     let packed = conv1d::pack(&op, p(wt));
     let gn = op.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta)));
-    let params = conv1d::Conv1dParams { packed: &packed, bias: p(bias), gn, kernel: Kernel::best() };
+    let params = conv1d::Conv1dParams { packed: Packed::F32(&packed), bias: p(bias), gn, kernel: Kernel::best() };
     let mut want = vec![0f32; rows * c.cout * t_out];
     let mut scratch = vec![0f32; conv1d::scratch_len(&op, rows)];
     conv1d::conv1d(&op, rows, &inputs, &params, &mut want, SeqLayout::ChannelsFirst, &mut scratch);
@@ -412,7 +412,8 @@ fn conv_t1d_case(ctx: &Arc<GpuContext>, cin: usize, cout: usize, t_in: usize, k:
     let mut want = vec![0f32; rows * cout * t_out];
     let mut scratch = vec![0f32; conv1d::scratch_len_transposed(&op, rows)];
     let input = Seq { data: &xv, layout: SeqLayout::ChannelsFirst };
-    let params = conv1d::TransposedParams { packed: &conv1d::pack_transposed(&op, p(wt)), bias: p(b), kernel: Kernel::best() };
+    let packed = conv1d::pack_transposed(&op, p(wt));
+    let params = conv1d::TransposedParams { packed: Packed::F32(&packed), bias: p(b), kernel: Kernel::best() };
     conv1d::conv_transpose1d(&op, rows, input, &params, &mut want, SeqLayout::ChannelsFirst, &mut scratch);
     let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap();
     let coefs = [StepCoefs { t: 0, noise_step: 1, sqrt_ab: 1.0, sqrt_one_minus_ab: 0.0, c_x0: 1.0, c_xt: 0.0, sigma: 0.0, clip: 1.0 }];

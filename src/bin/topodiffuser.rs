@@ -8,7 +8,9 @@ use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
 use topodiffuser::weights::{self, WeightSource};
-use topodiffuser::{metrics, model, scene, viz, BackendChoice, Error, ModelConfig, Noise, PredictOptions, Predictor, Result};
+use topodiffuser::{
+    metrics, model, scene, viz, BackendChoice, CpuOptions, Error, ModelConfig, Noise, Precision, PredictOptions, Predictor, Result,
+};
 
 /// TopoDiffuser: multi-modal trajectory prediction from LiDAR, history and a topometric route.
 #[derive(Parser)]
@@ -71,6 +73,11 @@ struct BenchArgs {
     /// Comma-separated backends: cpu, gpu, auto.
     #[arg(long, default_value = "cpu")]
     backends: String,
+    /// Comma-separated storage of the CPU denoiser's weights, each its own rows: f32 (the
+    /// model as defined), f16 (half the bytes per step; see docs/PERFORMANCE.md). Other
+    /// backends run f32 only.
+    #[arg(long, default_value = "f32")]
+    denoiser_weights: String,
     /// Comma-separated presets.
     #[arg(long, default_value = "compact,paper")]
     presets: String,
@@ -165,6 +172,17 @@ struct SamplingArgs {
     /// Executor: auto (a real GPU adapter if present, else the CPU path), cpu or gpu.
     #[arg(long, default_value = "auto")]
     backend: String,
+    /// How the CPU backend stores the denoiser's weights: f32 (the model as defined) or f16
+    /// (rounded to half floats, f32 arithmetic: a faster denoising loop at a small deviation,
+    /// docs/PERFORMANCE.md); f16 needs --backend cpu.
+    #[arg(long, default_value = "f32")]
+    denoiser_weights: String,
+}
+
+impl SamplingArgs {
+    fn cpu_options(&self) -> Result<CpuOptions> {
+        Ok(CpuOptions { denoiser_weights: parse_precision(&self.denoiser_weights)? })
+    }
 }
 
 /// The raw inputs of one scene.
@@ -286,7 +304,7 @@ fn predict(a: PredictArgs) -> Result<()> {
     if a.sampling.samples == 0 {
         return Err(Error::arg("--samples", "K must be at least 1"));
     }
-    let mut predictor = Predictor::load(&a.weights, a.preset.as_deref(), backend, a.sampling.samples)?;
+    let mut predictor = Predictor::load_with(&a.weights, a.preset.as_deref(), backend, a.sampling.samples, a.sampling.cpu_options()?)?;
     let cfg = predictor.config.clone();
     let (bev, scene) = match &a.bev {
         Some(path) => (scene::read_bev_file(path, &cfg.bev)?, None),
@@ -352,7 +370,7 @@ fn predict(a: PredictArgs) -> Result<()> {
 }
 
 fn demo(a: DemoArgs) -> Result<()> {
-    let mut predictor = Predictor::load(&a.weights, None, a.sampling.backend.parse()?, a.sampling.samples)?;
+    let mut predictor = Predictor::load_with(&a.weights, None, a.sampling.backend.parse()?, a.sampling.samples, a.sampling.cpu_options()?)?;
     let data = topodiffuser::dataset::DatasetReader::open(&a.data)?;
     let cfg = predictor.config.clone();
     let label = if predictor.trained { "trained" } else { "UNTRAINED: random weights, not predictions" };
@@ -450,6 +468,10 @@ fn dataset(a: DatasetArgs) -> Result<()> {
     Ok(())
 }
 
+fn parse_precision(s: &str) -> Result<Precision> {
+    s.parse().map_err(|e: String| Error::arg("denoiser-weights", e))
+}
+
 fn parse_list<T: std::str::FromStr>(s: &str, flag: &'static str) -> Result<Vec<T>> {
     split_list(s).iter().map(|x| x.parse().map_err(|_| Error::arg(flag, format!("cannot parse `{x}`")))).collect()
 }
@@ -457,6 +479,7 @@ fn parse_list<T: std::str::FromStr>(s: &str, flag: &'static str) -> Result<Vec<T
 fn bench(a: BenchArgs) -> Result<()> {
     let opts = topodiffuser::bench::BenchOptions {
         backends: split_list(&a.backends).iter().map(|b| b.parse()).collect::<Result<_>>()?,
+        denoiser_weights: split_list(&a.denoiser_weights).iter().map(|w| parse_precision(w)).collect::<Result<_>>()?,
         presets: split_list(&a.presets),
         samples: parse_list(&a.samples, "--samples")?,
         steps: parse_list(&a.steps, "--steps")?,
@@ -512,7 +535,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let steps_grid: Vec<usize> = a.ablate_steps.as_deref().map(|l| parse_list(l, "--ablate-steps")).transpose()?.unwrap_or_default();
     let samples_grid: Vec<usize> = a.ablate_samples.as_deref().map(|l| parse_list(l, "--ablate-samples")).transpose()?.unwrap_or_default();
     let max_k = samples_grid.iter().copied().chain([a.sampling.samples]).max().unwrap_or(1);
-    let mut predictor = Predictor::load(&a.weights, a.preset.as_deref(), backend, max_k)?;
+    let mut predictor = Predictor::load_with(&a.weights, a.preset.as_deref(), backend, max_k, a.sampling.cpu_options()?)?;
     let data = topodiffuser::dataset::DatasetReader::open(&a.data)?;
     let opts = topodiffuser::eval::EvalOptions {
         sequences: split_list(&a.sequences),

@@ -13,7 +13,7 @@
 use std::ops::Range;
 
 use super::act::mish_fast;
-use super::skinny_gemm::{self, Kernel, Runs, BLOCK};
+use super::skinny_gemm::{self, Kernel, Packed, Runs, BLOCK};
 use crate::plan::{Conv1d, ConvTranspose1d};
 
 /// How the CPU stores a `[R, C, T]` activation.
@@ -118,7 +118,7 @@ pub struct Conv1dInputs<'a> {
 /// Parameters: the packed weight ([`pack`]), bias and, with GroupNorm, gamma and beta; and the
 /// GEMM kernel to run ([`Kernel::best`] but in tests).
 pub struct Conv1dParams<'a> {
-    pub packed: &'a [f32],
+    pub packed: Packed<'a>,
     pub bias: &'a [f32],
     pub gn: Option<(&'a [f32], &'a [f32])>,
     pub kernel: Kernel,
@@ -126,7 +126,7 @@ pub struct Conv1dParams<'a> {
 
 /// A transposed convolution's parameters: the packed weight ([`pack_transposed`]), bias, kernel.
 pub struct TransposedParams<'a> {
-    pub packed: &'a [f32],
+    pub packed: Packed<'a>,
     pub bias: &'a [f32],
     pub kernel: Kernel,
 }
@@ -173,12 +173,12 @@ pub fn channel_split(cout: usize, per_group: usize) -> usize {
 }
 
 /// The part of `packed` ([`pack`]) that output channels `ch` read.
-pub fn packed_channels<'a>(op: &Conv1d, packed: &'a [f32], ch: Range<usize>) -> &'a [f32] {
+pub fn packed_channels<'a>(op: &Conv1d, packed: Packed<'a>, ch: Range<usize>) -> Packed<'a> {
     if ch.is_empty() {
-        return &[];
+        return packed.slice(0..0);
     }
     let row = (op.cin_a + op.cin_b) * op.k * BLOCK;
-    &packed[ch.start / BLOCK * row..ch.end.div_ceil(BLOCK) * row]
+    packed.slice(ch.start / BLOCK * row..ch.end.div_ceil(BLOCK) * row)
 }
 
 /// Whether `ch` is all of `0..cout`, or one side of `split`.
@@ -238,6 +238,15 @@ pub unsafe fn conv1d_channels(
     // Without a second input, a view of nothing: every column's run of it is empty, at 0.
     let b = b.unwrap_or(Last { data: &[], c: 0, t: 0, pad: 0 });
     let rb = Runs { x: b.data, len: op.k * op.cin_b, at: |j| first_tap(&b, j) };
+    // Output time `tt` reads input times `tt·s − pad + q`; the taps `q` outside `0..t_in` fall on
+    // zero rows.
+    let taps = skinny_gemm::Taps {
+        count: op.k,
+        valid: |j: usize| {
+            let first = ((j % t) * s) as isize - op.pad as isize;
+            (-first).clamp(0, op.k as isize) as usize..(op.t_in as isize - first).clamp(0, op.k as isize) as usize
+        },
+    };
     let epi = Epilogue {
         bias: p.bias,
         gn: op.gn_mish.as_ref().zip(p.gn).map(|(gn, (gamma, beta))| (per_group(op), gn.eps, gamma, beta)),
@@ -248,7 +257,7 @@ pub unsafe fn conv1d_channels(
     // SAFETY: passed on from the caller (channels `ch` of `y` are this thread's).
     unsafe {
         with_output(rows, op.cout, t, ch, y, y_len, y_layout, scratch, &epi, |out, len, at| {
-            skinny_gemm::gemm_columns(p.kernel, p.packed, op.cout, blocks, rows * t, &ra, &rb, out, len, |j| at(j / t, j % t));
+            skinny_gemm::gemm_columns(p.kernel, p.packed, op.cout, blocks, rows * t, &ra, &rb, &taps, out, len, |j| at(j / t, j % t));
         })
     }
 }
@@ -550,12 +559,14 @@ pub unsafe fn conv_transpose1d_channels(
             let mut w0 = 0;
             for ph in phases(op) {
                 let kk = ph.taps * op.cin;
-                let w = &p.packed[w0..];
-                w0 += skinny_gemm::blocked_len(op.cout, kk, BLOCK);
+                let phase_len = skinny_gemm::blocked_len(op.cout, kk, BLOCK);
+                let w = p.packed.slice(w0..w0 + phase_len);
+                w0 += phase_len;
                 let q = ph.outputs;
                 let runs = Runs { x: x.data, len: kk, at: |j| if kk == 0 { 0 } else { x.at(j / q, (j % q) as isize + ph.shift) } };
                 let output = |j: usize| at(j / q, (j % q) * op.stride + ph.phase);
-                skinny_gemm::gemm_columns(p.kernel, w, op.cout, blocks.clone(), rows * q, &runs, &skinny_gemm::no_runs(), out, len, output);
+                let (no_b, all) = (skinny_gemm::no_runs(), skinny_gemm::all_taps());
+                skinny_gemm::gemm_columns(p.kernel, w, op.cout, blocks.clone(), rows * q, &runs, &no_b, &all, out, len, output);
             }
         })
     }
@@ -705,7 +716,7 @@ mod tests {
                 let film = Film { t_row: &t_row, cond: &cond, width: cout + 3, samples_per_scene: 3, first_row: 1 };
                 let packed = pack(&op, &w);
                 let gn = full.then_some((gamma.as_slice(), beta.as_slice()));
-                let p = Conv1dParams { packed: &packed, bias: &bias, gn, kernel: Kernel::Portable };
+                let p = Conv1dParams { packed: Packed::F32(&packed), bias: &bias, gn, kernel: Kernel::Portable };
                 let want = reference(&op, rows, &a, &b, &w, &p, full.then_some(&film), full.then_some(res.as_slice()));
                 for ((li, lo), kernel) in layouts(pad_needed(&op)).into_iter().flat_map(|l| kernels().map(move |k| (l, k))) {
                     let p = Conv1dParams { kernel, ..p };
@@ -773,7 +784,7 @@ mod tests {
         };
         let (x, w, bias) = (values(3 * 4, 1), values(64 * 3 * 3, 2), values(64, 3));
         let packed = pack(&op, &w);
-        let p = Conv1dParams { packed: &packed, bias: &bias, gn: None, kernel: Kernel::Portable };
+        let p = Conv1dParams { packed: Packed::F32(&packed), bias: &bias, gn: None, kernel: Kernel::Portable };
         let inp = Conv1dInputs { a: Seq { data: &x, layout: SeqLayout::ChannelsFirst }, b: None, residual: None, film: None };
         let (mut y, mut scratch) = (vec![0f32; 64 * 4], vec![0f32; scratch_len(&op, 1)]);
         // SAFETY: `y` holds the row, and nothing else touches it.
@@ -820,7 +831,7 @@ mod tests {
             }
             let packed = pack_transposed(&op, &w);
             for ((li, lo), kernel) in layouts(pad_needed_transposed(&op)).into_iter().flat_map(|l| kernels().map(move |k| (l, k))) {
-                let p = TransposedParams { packed: &packed, bias: &b, kernel };
+                let p = TransposedParams { packed: Packed::F32(&packed), bias: &b, kernel };
                 let case = format!("{cin}->{cout} k{k} s{s} {li:?}->{lo:?} {kernel:?}");
                 let xl = to_layout(&x, rows, cin, t_in, li);
                 let mut y = vec![0f32; rows * lo.row_len(cout, t_out)];

@@ -16,8 +16,19 @@
 //! broadcasting one input float per column and reduction step, and re-reads a block
 //! (≤ 200 KB, L2-resident) once per further 12 columns. Without AVX-512 a portable loop over
 //! the same layout runs.
+//!
+//! A convolution's column whose taps fall partly on zero padding skips them ([`Taps`]): the
+//! reduction is cut at the tap boundaries, and each part runs on just the columns that read it
+//! (summed into the outputs after the first), so at the U-Net's T = 2 a k = 3 convolution does
+//! two thirds of its products and each weight is still read once.
+//!
+//! The packed weights are f32, or, as an option ([`Precision::F16`]), IEEE half floats that the
+//! kernel widens to f32 as it loads them: the products and sums stay f32, only the weights are
+//! rounded (relative error ≤ 2⁻¹¹), and a step streams half the bytes.
 
 use std::ops::Range;
+
+pub use half::f16;
 
 /// Whether this CPU runs the AVX-512 kernels (this GEMM's, and the encoder's direct convolution).
 pub fn available() -> bool {
@@ -55,6 +66,116 @@ pub fn pack_blocked(w: &[f32], m: usize, k: usize, block: usize) -> Vec<f32> {
     t
 }
 
+/// How the packed weights are stored.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    /// As the weights file has them.
+    #[default]
+    F32,
+    /// Rounded to IEEE half floats (nearest, ties to even), widened to f32 as the kernel loads them.
+    F16,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "f16" => Ok(Precision::F16),
+            other => Err(format!("expected f32 or f16, got `{other}`")),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+        })
+    }
+}
+
+/// Packed weights in their precision, owned.
+#[derive(Clone, Debug)]
+pub enum PackedBuf {
+    F32(Vec<f32>),
+    F16(Vec<f16>),
+}
+
+impl PackedBuf {
+    /// `w` (packed, f32) stored in `precision`.
+    pub fn new(w: Vec<f32>, precision: Precision) -> Self {
+        match precision {
+            Precision::F32 => PackedBuf::F32(w),
+            Precision::F16 => PackedBuf::F16(w.iter().map(|&v| f16::from_f32(v)).collect()),
+        }
+    }
+
+    pub fn as_packed(&self) -> Packed<'_> {
+        match self {
+            PackedBuf::F32(w) => Packed::F32(w),
+            PackedBuf::F16(w) => Packed::F16(w),
+        }
+    }
+}
+
+/// Packed weights in their precision, borrowed; lengths and offsets count weights, not bytes.
+#[derive(Clone, Copy, Debug)]
+pub enum Packed<'a> {
+    F32(&'a [f32]),
+    F16(&'a [f16]),
+}
+
+impl<'a> Packed<'a> {
+    pub fn len(&self) -> usize {
+        match self {
+            Packed::F32(w) => w.len(),
+            Packed::F16(w) => w.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Weights `range` of these.
+    pub fn slice(&self, range: Range<usize>) -> Packed<'a> {
+        match *self {
+            Packed::F32(w) => Packed::F32(&w[range]),
+            Packed::F16(w) => Packed::F16(&w[range]),
+        }
+    }
+
+    /// The bytes they occupy (for prefetching).
+    pub fn bytes(&self) -> &'a [u8] {
+        match *self {
+            Packed::F32(w) => bytemuck::cast_slice(w),
+            Packed::F16(w) => bytemuck::cast_slice(w),
+        }
+    }
+}
+
+/// A weight type the kernels read: f32 or f16.
+trait Weight: Copy {
+    const F16: bool;
+    fn to_f32(self) -> f32;
+}
+
+impl Weight for f32 {
+    const F16: bool = false;
+    fn to_f32(self) -> f32 {
+        self
+    }
+}
+
+impl Weight for f16 {
+    const F16: bool = true;
+    fn to_f32(self) -> f32 {
+        f16::to_f32(self)
+    }
+}
+
 /// One input of [`gemm_columns`]: column `j` reads `x[at(j)..at(j) + len]`.
 pub struct Runs<'a, F> {
     pub x: &'a [f32],
@@ -71,6 +192,20 @@ impl<F: Fn(usize) -> usize> Runs<'_, F> {
 /// No second input.
 pub fn no_runs() -> Runs<'static, fn(usize) -> usize> {
     Runs { x: &[], len: 0, at: |_| 0 }
+}
+
+/// Which parts of the columns' runs can be non-zero: each run (of `a` and of `b`) is `count`
+/// equal parts, a convolution's taps, and column `j` reads only parts `valid(j)` (an interval):
+/// the others fall on zero padding, so skipping them changes nothing but the work (at the
+/// U-Net's T = 2, a third of a k = 3 convolution's products).
+pub struct Taps<F> {
+    pub count: usize,
+    pub valid: F,
+}
+
+/// Every part of every run read.
+pub fn all_taps() -> Taps<fn(usize) -> Range<usize>> {
+    Taps { count: 1, valid: |_| 0..1 }
 }
 
 /// Which implementation of the kernel runs (both read the same packed layout).
@@ -95,24 +230,54 @@ impl Kernel {
 
 /// For the output-channel blocks `blocks` of the packed `w` (`[⌈m/32⌉][a.len + b.len][32]`) and
 /// every column `j < n`: `y[out(j) + i] = Σₚ w[i, p] · run_j[p]` for the block's channels
-/// `i < m`, where `run_j` is column j's run of `a` followed by its run of `b`.
+/// `i < m`, where `run_j` is column j's run of `a` followed by its run of `b`, and the sum skips
+/// the parts of the runs `taps` has as zeros.
 ///
 /// # Panics
-/// If `w` is too short, a column's run lies outside its input or its outputs outside `y`, or
+/// If `w` is too short, a column's run lies outside its input or its outputs outside `y`, the
+/// runs do not split into `taps.count` parts or a column's valid parts are not among them, or
 /// `kernel` is [`Kernel::Avx512`] on a CPU without it.
 ///
 /// # Safety
 /// `y` must be valid for writes of `y_len` floats, and no other thread may access the written
 /// floats (`out(j) + i` for the blocks' channels) while this runs.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: Fn(usize) -> usize>(
+pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FT: Fn(usize) -> Range<usize>, FY: Fn(usize) -> usize>(
     kernel: Kernel,
-    w: &[f32],
+    w: Packed,
     m: usize,
     blocks: Range<usize>,
     n: usize,
     a: &Runs<FA>,
     b: &Runs<FB>,
+    taps: &Taps<FT>,
+    y: *mut f32,
+    y_len: usize,
+    out: FY,
+) {
+    // SAFETY: passed on.
+    unsafe {
+        match w {
+            Packed::F32(w) => gemm_typed(kernel, w, m, blocks, n, a, b, taps, y, y_len, out),
+            Packed::F16(w) => gemm_typed(kernel, w, m, blocks, n, a, b, taps, y, y_len, out),
+        }
+    }
+}
+
+/// [`gemm_columns`] for one weight type.
+///
+/// # Safety
+/// As for [`gemm_columns`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FT: Fn(usize) -> Range<usize>, FY: Fn(usize) -> usize>(
+    kernel: Kernel,
+    w: &[E],
+    m: usize,
+    blocks: Range<usize>,
+    n: usize,
+    a: &Runs<FA>,
+    b: &Runs<FB>,
+    taps: &Taps<FT>,
     y: *mut f32,
     y_len: usize,
     out: FY,
@@ -128,7 +293,17 @@ pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: F
             "skinny gemm: column {j} reads past its input"
         );
         assert!(within(out(j), ch_end, y_len), "skinny gemm: column {j} writes past the output");
+        let v = (taps.valid)(j);
+        assert!(v.start <= v.end && v.end <= taps.count, "skinny gemm: column {j}'s valid parts {v:?} are not among {}", taps.count);
     }
+    assert!(
+        taps.count > 0 && a.len.is_multiple_of(taps.count) && b.len.is_multiple_of(taps.count),
+        "skinny gemm: runs of {} and {} do not split into {} parts",
+        a.len,
+        b.len,
+        taps.count
+    );
+    let (pa, pb) = (a.len / taps.count, b.len / taps.count);
     // Columns per pass, balanced: 10 = one pass of 10 rather than 6 + 4.
     let step = if n == 0 { 1 } else { n.div_ceil(n.div_ceil(MAX_COLS)) };
     for blk in blocks {
@@ -140,14 +315,52 @@ pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: F
             let xa: [*const f32; MAX_COLS] = std::array::from_fn(|c| a.x.as_ptr().wrapping_add(a.start(j0 + c.min(cols - 1))));
             let xb: [*const f32; MAX_COLS] = std::array::from_fn(|c| b.x.as_ptr().wrapping_add(b.start(j0 + c.min(cols - 1))));
             let ys: [*mut f32; MAX_COLS] = std::array::from_fn(|c| y.wrapping_add(out(j0 + c.min(cols - 1)) + blk * BLOCK));
-            let tile = Tile { w: wb.as_ptr(), ka: a.len, kb: b.len, xa, xb, y: ys, lanes };
-            // SAFETY: the first `cols` pointers of each array are columns `j0..j0 + cols`, whose
-            // runs and outputs were bounds-checked above; the block holds `kk · 32` floats.
-            unsafe {
-                match kernel {
-                    #[cfg(target_arch = "x86_64")]
-                    Kernel::Avx512 => avx512::tile(&tile, cols),
-                    _ => tile_portable(&tile, cols),
+            let valid: [Range<usize>; MAX_COLS] = std::array::from_fn(|c| if c < cols { (taps.valid)(j0 + c) } else { 0..0 });
+            // The parts between consecutive interval ends, each run on the columns that read it.
+            let mut ends = [0usize; 2 * MAX_COLS];
+            for (e, v) in ends.chunks_mut(2).zip(&valid[..cols]) {
+                (e[0], e[1]) = (v.start, v.end);
+            }
+            let ends = &mut ends[..2 * cols];
+            ends.sort_unstable();
+            // One interval for all (the common case): stored as summed; else zeroed, then added to.
+            let whole = valid[..cols].iter().all(|v| *v == valid[0]) && !valid[0].is_empty();
+            if !whole {
+                for &yc in &ys[..cols] {
+                    // SAFETY: the column's `lanes` outputs of this block, bounds-checked above.
+                    unsafe { std::ptr::write_bytes(yc, 0, lanes) };
+                }
+            }
+            for seg in ends.windows(2).filter(|s| s[0] < s[1]) {
+                let (q0, q1) = (seg[0], seg[1]);
+                let mut tile = Tile {
+                    wa: wb[q0 * pa * BLOCK..].as_ptr(),
+                    wb: wb[(a.len + q0 * pb) * BLOCK..].as_ptr(),
+                    ka: (q1 - q0) * pa,
+                    kb: (q1 - q0) * pb,
+                    xa: [std::ptr::null(); MAX_COLS],
+                    xb: [std::ptr::null(); MAX_COLS],
+                    y: [std::ptr::null_mut(); MAX_COLS],
+                    lanes,
+                    add: !whole,
+                };
+                let mut active = 0;
+                for c in (0..cols).filter(|&c| valid[c].start <= q0 && q1 <= valid[c].end) {
+                    (tile.xa[active], tile.xb[active], tile.y[active]) = (xa[c].wrapping_add(q0 * pa), xb[c].wrapping_add(q0 * pb), ys[c]);
+                    active += 1;
+                }
+                if active == 0 {
+                    continue;
+                }
+                // SAFETY: the first `active` pointers of each array are columns of
+                // `j0..j0 + cols` at part `q0`, which they read up to part `q1`: inside their
+                // runs and outputs, bounds-checked above; the block holds `kk · 32` weights.
+                unsafe {
+                    match kernel {
+                        #[cfg(target_arch = "x86_64")]
+                        Kernel::Avx512 => avx512::tile(&tile, active),
+                        _ => tile_portable(&tile, active),
+                    }
                 }
             }
             j0 += cols;
@@ -155,9 +368,11 @@ pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FY: F
     }
 }
 
-/// One kernel call: a block's weights, and per column its input runs and output.
-struct Tile {
-    w: *const f32,
+/// One kernel call: a block's weights for the parts of `a` and `b` it reduces, and per column
+/// its input runs and output.
+struct Tile<E> {
+    wa: *const E,
+    wb: *const E,
     ka: usize,
     kb: usize,
     xa: [*const f32; MAX_COLS],
@@ -165,24 +380,31 @@ struct Tile {
     y: [*mut f32; MAX_COLS],
     /// Channels of the block that exist (≤ 32); the rest are computed on zero weights, not stored.
     lanes: usize,
+    /// Whether the sums are added to the outputs rather than stored.
+    add: bool,
 }
 
 /// The kernel without AVX-512, column by column.
 ///
 /// # Safety
 /// As for [`avx512::tile`].
-unsafe fn tile_portable(t: &Tile, cols: usize) {
+unsafe fn tile_portable<E: Weight>(t: &Tile<E>, cols: usize) {
     for c in 0..cols {
         let mut acc = [0f32; BLOCK];
-        for (x, len, w0) in [(t.xa[c], t.ka, 0), (t.xb[c], t.kb, t.ka)] {
+        for (x, len, w) in [(t.xa[c], t.ka, t.wa), (t.xb[c], t.kb, t.wb)] {
             for p in 0..len {
-                // SAFETY: p < the run's length (the caller's bounds), and row w0 + p of the block.
-                let (v, row) = unsafe { (*x.add(p), std::slice::from_raw_parts(t.w.add((w0 + p) * BLOCK), BLOCK)) };
-                acc.iter_mut().zip(row).for_each(|(a, &w)| *a += w * v);
+                // SAFETY: p < the run's length (the caller's bounds), and row p of its weights.
+                let (v, row) = unsafe { (*x.add(p), std::slice::from_raw_parts(w.add(p * BLOCK), BLOCK)) };
+                acc.iter_mut().zip(row).for_each(|(a, &w)| *a += w.to_f32() * v);
             }
         }
         // SAFETY: the column's outputs are in bounds for the block's `lanes` channels.
-        unsafe { std::ptr::copy_nonoverlapping(acc.as_ptr(), t.y[c], t.lanes) };
+        let y = unsafe { std::slice::from_raw_parts_mut(t.y[c], t.lanes) };
+        if t.add {
+            y.iter_mut().zip(&acc).for_each(|(y, a)| *y += a);
+        } else {
+            y.copy_from_slice(&acc[..t.lanes]);
+        }
     }
 }
 
@@ -190,55 +412,77 @@ unsafe fn tile_portable(t: &Tile, cols: usize) {
 mod avx512 {
     use std::arch::x86_64::*;
 
-    use super::{Tile, BLOCK};
+    use super::{Tile, Weight, BLOCK};
 
     /// Channels per register.
     const L: usize = 16;
-    /// How far ahead (in reduction steps of 128 bytes) the weights are prefetched; measured at
-    /// K = 5, 100 steps, one core: none 83–85 ms, 4: 68, 8–16: 67–68, 32: 75 (docs/PERFORMANCE.md).
-    const PREFETCH_ROWS: usize = 12;
+    /// How far ahead (in bytes of the block's stream) the weights are prefetched: 12 reduction
+    /// steps of f32; measured at K = 5, 100 steps, one core, in steps of 128 bytes: none 83–85 ms,
+    /// 4: 68, 8–16: 67–68, 32: 75 (docs/PERFORMANCE.md); for f16 the same distance in bytes.
+    const PREFETCH_BYTES: usize = 12 * 128;
 
     /// # Safety
     /// AVX-512F must be present; for `c < cols`, `xa[c]` and `xb[c]` must be readable for `ka`
-    /// and `kb` floats and `y[c]` writable for `lanes` floats; `w` readable for `(ka + kb) · 32`.
+    /// and `kb` floats and `y[c]` readable and writable for `lanes` floats; `wa` readable for
+    /// `ka · 32` weights and `wb` for `kb · 32`.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn tile(t: &Tile, cols: usize) {
+    pub unsafe fn tile<E: Weight>(t: &Tile<E>, cols: usize) {
         // SAFETY: the contract above, passed on.
         unsafe {
             match cols {
-                1 => cols_n::<1>(t),
-                2 => cols_n::<2>(t),
-                3 => cols_n::<3>(t),
-                4 => cols_n::<4>(t),
-                5 => cols_n::<5>(t),
-                6 => cols_n::<6>(t),
-                7 => cols_n::<7>(t),
-                8 => cols_n::<8>(t),
-                9 => cols_n::<9>(t),
-                10 => cols_n::<10>(t),
-                11 => cols_n::<11>(t),
-                _ => cols_n::<12>(t),
+                1 => cols_n::<1, E>(t),
+                2 => cols_n::<2, E>(t),
+                3 => cols_n::<3, E>(t),
+                4 => cols_n::<4, E>(t),
+                5 => cols_n::<5, E>(t),
+                6 => cols_n::<6, E>(t),
+                7 => cols_n::<7, E>(t),
+                8 => cols_n::<8, E>(t),
+                9 => cols_n::<9, E>(t),
+                10 => cols_n::<10, E>(t),
+                11 => cols_n::<11, E>(t),
+                _ => cols_n::<12, E>(t),
+            }
+        }
+    }
+
+    /// One reduction step's 32 weights as f32, in two registers.
+    ///
+    /// # Safety
+    /// AVX-512F must be present and `row` readable for 32 weights.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn load_row<E: Weight>(row: *const E) -> (__m512, __m512) {
+        // SAFETY: the contract above (32 weights of `E`: two halves of 16 f32 or 16 f16).
+        unsafe {
+            if E::F16 {
+                let h = row as *const __m256i;
+                (_mm512_cvtph_ps(_mm256_loadu_si256(h)), _mm512_cvtph_ps(_mm256_loadu_si256(h.add(1))))
+            } else {
+                let f = row as *const f32;
+                (_mm512_loadu_ps(f), _mm512_loadu_ps(f.add(L)))
             }
         }
     }
 
     /// `NJ` columns × 32 channels in `2·NJ` accumulators.
     #[target_feature(enable = "avx512f")]
-    unsafe fn cols_n<const NJ: usize>(t: &Tile) {
+    unsafe fn cols_n<const NJ: usize, E: Weight>(t: &Tile<E>) {
         let mut acc = [[_mm512_setzero_ps(); 2]; NJ];
         let xa: [*const f32; NJ] = std::array::from_fn(|c| t.xa[c]);
         let xb: [*const f32; NJ] = std::array::from_fn(|c| t.xb[c]);
-        for (x, len, w) in [(&xa, t.ka, t.w), (&xb, t.kb, t.w.wrapping_add(t.ka * BLOCK))] {
+        for (x, len, w) in [(&xa, t.ka, t.wa), (&xb, t.kb, t.wb)] {
             for p in 0..len {
                 // SAFETY: row p of this run's part of the block, and float p of each column's run.
                 unsafe {
                     // The weights stream from L3 once per step: ask for them a few rows ahead
                     // (the hardware prefetchers stop at each 4 KB page).
-                    let ahead = w.wrapping_add((p + PREFETCH_ROWS) * BLOCK) as *const i8;
-                    _mm_prefetch::<_MM_HINT_T0>(ahead);
-                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
-                    let w0 = _mm512_loadu_ps(w.add(p * BLOCK));
-                    let w1 = _mm512_loadu_ps(w.add(p * BLOCK + L));
+                    let row = w.add(p * BLOCK);
+                    let ahead = (row as *const i8).wrapping_add(PREFETCH_BYTES);
+                    for line in 0..size_of::<E>() / 2 {
+                        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64 * line));
+                    }
+                    let (w0, w1) = load_row(row);
                     for (a, xc) in acc.iter_mut().zip(x) {
                         let v = _mm512_set1_ps(*xc.add(p));
                         a[0] = _mm512_fmadd_ps(w0, v, a[0]);
@@ -250,9 +494,13 @@ mod avx512 {
         let lo = t.lanes.min(L);
         let mask = |n: usize| if n >= L { 0xFFFF } else { ((1u32 << n) - 1) as __mmask16 };
         let (m0, m1) = (mask(lo), mask(t.lanes - lo));
-        for (a, &y) in acc.iter().zip(&t.y) {
+        for (a, &y) in acc.iter_mut().zip(&t.y) {
             // SAFETY: the column's `lanes` outputs are writable; masked lanes are not touched.
             unsafe {
+                if t.add {
+                    a[0] = _mm512_add_ps(a[0], _mm512_maskz_loadu_ps(m0, y));
+                    a[1] = _mm512_add_ps(a[1], _mm512_maskz_loadu_ps(m1, y.wrapping_add(L)));
+                }
                 _mm512_mask_storeu_ps(y, m0, a[0]);
                 // (`wrapping_add`: with `lanes ≤ 16` this address may lie past the output.)
                 _mm512_mask_storeu_ps(y.wrapping_add(L), m1, a[1]);
@@ -264,6 +512,77 @@ mod avx512 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn kernels() -> impl Iterator<Item = Kernel> {
+        [Kernel::Portable, Kernel::Avx512].into_iter().filter(|&k| k == Kernel::Portable || available())
+    }
+
+    /// Skipped parts of the runs are never read (they hold NaN here) and the sum over the valid
+    /// parts is exact to f32 (against f64); with f16 weights it is the f32 kernel's on the
+    /// f16-rounded weights, bit for bit; columns with no valid part are zero.
+    #[test]
+    fn skips_the_zero_taps_and_widens_f16_weights_exactly() {
+        // (channels, columns, run parts, floats per part of `a` and of `b`)
+        for &(m, n, count, pa, pb) in &[(64, 12, 3, 16, 0), (40, 7, 3, 5, 4), (256, 10, 3, 32, 32), (32, 5, 5, 3, 0), (33, 13, 2, 1, 2)] {
+            let (ka, kb) = (count * pa, count * pb);
+            let k = ka + kb;
+            // Column j reads parts lo(j)..hi(j): every interval, the empty one included.
+            let valid = |j: usize| {
+                let lo = (j * 7 % (count + 1)).min(count);
+                lo..(lo + j % (count + 1)).min(count)
+            };
+            let w: Vec<f32> = (0..m * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0 + 1e-3).collect();
+            // Disjoint runs, NaN where a column must not read.
+            let fill = |len: usize, part: usize, seed: usize| -> Vec<f32> {
+                (0..n * len)
+                    .map(|i| {
+                        let (j, p) = (i / len, i % len);
+                        if valid(j).contains(&(p / part.max(1))) {
+                            ((i * seed % 97) as f32 - 48.0) / 48.0
+                        } else {
+                            f32::NAN
+                        }
+                    })
+                    .collect()
+            };
+            let (a, b) = (fill(ka, pa, 53), fill(kb, pb, 29));
+            let (ra, rb) = (Runs { x: &a, len: ka, at: |j| j * ka }, Runs { x: &b, len: kb, at: |j| j * kb });
+            let taps = Taps { count, valid };
+            let packed = pack_blocked(&w, m, k, BLOCK);
+            let rounded: Vec<f32> = packed.iter().map(|&v| f16::from_f32(v).to_f32()).collect();
+            let halves = PackedBuf::new(packed.clone(), Precision::F16);
+            for kernel in kernels() {
+                let run = |w: Packed| {
+                    let mut y = vec![f32::NAN; n * m];
+                    // SAFETY: `y` is this thread's, `n · m` floats long.
+                    unsafe { gemm_columns(kernel, w, m, 0..m.div_ceil(BLOCK), n, &ra, &rb, &taps, y.as_mut_ptr(), y.len(), |j| j * m) };
+                    y
+                };
+                let y = run(Packed::F32(&packed));
+                for j in 0..n {
+                    let parts = valid(j);
+                    for i in 0..m {
+                        let want: f64 =
+                            (0..ka).filter(|p| parts.contains(&(p / pa))).map(|p| w[i * k + p] as f64 * a[j * ka + p] as f64).sum::<f64>()
+                                + (0..kb)
+                                    .filter(|p| parts.contains(&(p / pb)))
+                                    .map(|p| w[i * k + ka + p] as f64 * b[j * kb + p] as f64)
+                                    .sum::<f64>();
+                        let got = y[j * m + i] as f64;
+                        assert!(
+                            (got - want).abs() <= 1e-5 * (k as f64).sqrt() * want.abs().max(1.0),
+                            "{kernel:?} m {m} n {n} parts {parts:?} ({i},{j}): {got} vs {want}"
+                        );
+                    }
+                }
+                let (y16, want16) = (run(halves.as_packed()), run(Packed::F32(&rounded)));
+                assert!(
+                    y16.iter().zip(&want16).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{kernel:?} m {m} n {n}: f16 weights differ from f32 on the rounded weights"
+                );
+            }
+        }
+    }
 
     /// Both kernels, on columns scattered over two inputs, against the f64 sum.
     #[test]
@@ -279,15 +598,14 @@ mod tests {
             let wt = pack_blocked(&w, m, k, BLOCK);
             // Column j writes channels at j·(m + 3) (a gap between columns that must stay NaN).
             let stride = m + 3;
-            for kernel in [Kernel::Portable, Kernel::Avx512] {
-                if kernel == Kernel::Avx512 && !available() {
-                    continue;
-                }
+            for kernel in kernels() {
                 let mut y = vec![f32::NAN; n * stride];
                 let (ra, rb) = (Runs { x: &a, len: ka, at: |j| 3 * j + 1 }, Runs { x: &b, len: kb, at: |j| 2 * j });
                 let blocks = 0..m.div_ceil(BLOCK);
                 // SAFETY: `y` is this thread's, `n · stride` floats long.
-                unsafe { gemm_columns(kernel, &wt, m, blocks, n, &ra, &rb, y.as_mut_ptr(), y.len(), |j| j * stride) };
+                unsafe {
+                    gemm_columns(kernel, Packed::F32(&wt), m, blocks, n, &ra, &rb, &all_taps(), y.as_mut_ptr(), y.len(), |j| j * stride)
+                };
                 for j in 0..n {
                     for i in 0..m {
                         let want: f64 = (0..ka).map(|p| w[i * k + p] as f64 * a[3 * j + 1 + p] as f64).sum::<f64>()

@@ -1,0 +1,62 @@
+//! The CPU executor's optional half-float denoiser weights (`CpuOptions::denoiser_weights =
+//! Precision::F16`: the U-Net's convolution weights rounded to IEEE half, relative error
+//! ≤ 2⁻¹¹, arithmetic in f32), held against PyTorch's f32 on the shipped trained weights' real
+//! test scenes (the fixture of `tests/trained_weights.rs`), with the fixture's noise:
+//! trajectories within [`F16_TRAJ_M`] (the f32 path holds 1e-4 m); the encoder's outputs are
+//! the f32 path's, bit for bit; and the option is really applied (the sample differs from f32's).
+//! Asking another backend for it is a typed error.
+
+use std::path::PathBuf;
+
+use topodiffuser::weights::TensorFile;
+use topodiffuser::{BackendChoice, CpuOptions, Error, Noise, Precision, PredictOptions, Predictor};
+
+/// Trajectories with f16 denoiser weights against PyTorch's f32, metres: measured 0.64 and
+/// 0.75 mm on the fixture's two scenes (the test prints them), against the f32 path's 1e-4 m.
+const F16_TRAJ_M: f64 = 2e-3;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn f16_denoiser_weights_stay_within_their_tolerance_of_pytorch() {
+    let fixture = TensorFile::open(root().join("tests/fixtures/trained_parity.safetensors")).unwrap();
+    let meta = |k: &str| fixture.metadata[k].clone();
+    let weights = root().join("weights").join(meta("weights_file"));
+    let (samples, steps): (usize, usize) = (meta("samples").parse().unwrap(), meta("steps").parse().unwrap());
+    let load = |w| Predictor::load_with(&weights, None, BackendChoice::Cpu, samples, CpuOptions { denoiser_weights: w }).unwrap();
+    let (mut f32p, mut f16p) = (load(Precision::F32), load(Precision::F16));
+    assert!(f16p.backend_name().contains("f16"), "{}", f16p.backend_name());
+    let noise = Noise::Supplied {
+        samples,
+        steps,
+        waypoints: f16p.config.waypoints,
+        x_t: fixture.f32_any("x_T").unwrap().1,
+        z: fixture.f32_any("z").unwrap().1,
+    };
+    let opts = PredictOptions { samples, steps, noise };
+    let scenes: usize = meta("n_scenes").parse().unwrap();
+    let mut worst = 0f64;
+    for i in 0..scenes {
+        let t = |name: &str| fixture.f32_any(&format!("{name}_{i}")).unwrap().1;
+        let (a, b) = (f32p.predict(&t("bev"), &opts).unwrap(), f16p.predict(&t("bev"), &opts).unwrap());
+        assert_eq!(a.cond, b.cond, "scene {i}: the encoder is f32 in both");
+        assert_ne!(a.sample_norm, b.sample_norm, "scene {i}: f16 weights changed nothing");
+        let got: Vec<f64> = b.trajectories.iter().flatten().flatten().copied().collect();
+        let err = got.iter().zip(&t("traj")).map(|(g, w)| (g - *w as f64).abs()).fold(0f64, f64::max);
+        println!("scene {i}: f16 trajectories within {err:.2e} m of PyTorch f32");
+        worst = worst.max(err);
+    }
+    assert!(worst <= F16_TRAJ_M, "f16 denoiser weights: trajectories {worst:.2e} m from PyTorch (tolerance {F16_TRAJ_M:.0e})");
+}
+
+#[test]
+fn f16_denoiser_weights_on_another_backend_is_a_typed_error() {
+    let weights = root().join("weights/topodiffuser-compact.safetensors");
+    for backend in [BackendChoice::Gpu, BackendChoice::Auto] {
+        let err = Predictor::load_with(&weights, None, backend, 5, CpuOptions { denoiser_weights: Precision::F16 }).err().expect("refused");
+        assert!(matches!(&err, Error::Arg { name: "denoiser-weights", .. }), "{backend:?}: {err}");
+        assert!(err.to_string().contains("cpu"), "{err}");
+    }
+}
