@@ -306,16 +306,35 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
     let (pa, pb) = (a.len / taps.count, b.len / taps.count);
     // Columns per pass, balanced: 10 = one pass of 10 rather than 6 + 4.
     let step = if n == 0 { 1 } else { n.div_ceil(n.div_ceil(MAX_COLS)) };
+    let passes = n.div_ceil(step);
+    // What a pass needs of its columns is the same for every block: looked up once per call
+    // (the callers' offset functions divide by T), for the first `CACHED_PASSES` passes.
+    let pass = |pi: usize| {
+        let (j0, cols) = (pi * step, step.min(n - pi * step));
+        let col = |c: usize| j0 + c.min(cols - 1);
+        Pass {
+            cols,
+            xa: std::array::from_fn(|c| a.x.as_ptr().wrapping_add(a.start(col(c)))),
+            xb: std::array::from_fn(|c| b.x.as_ptr().wrapping_add(b.start(col(c)))),
+            out: std::array::from_fn(|c| out(col(c))),
+            valid: std::array::from_fn(|c| if c < cols { (taps.valid)(j0 + c) } else { 0..0 }),
+        }
+    };
+    let cached: [Pass; CACHED_PASSES] = std::array::from_fn(|pi| if pi < passes { pass(pi) } else { Pass::EMPTY });
     for blk in blocks {
         let wb = &w[blk * kk * BLOCK..][..kk * BLOCK];
         let lanes = (m - blk * BLOCK).min(BLOCK);
-        let mut j0 = 0;
-        while j0 < n {
-            let cols = step.min(n - j0);
-            let xa: [*const f32; MAX_COLS] = std::array::from_fn(|c| a.x.as_ptr().wrapping_add(a.start(j0 + c.min(cols - 1))));
-            let xb: [*const f32; MAX_COLS] = std::array::from_fn(|c| b.x.as_ptr().wrapping_add(b.start(j0 + c.min(cols - 1))));
-            let ys: [*mut f32; MAX_COLS] = std::array::from_fn(|c| y.wrapping_add(out(j0 + c.min(cols - 1)) + blk * BLOCK));
-            let valid: [Range<usize>; MAX_COLS] = std::array::from_fn(|c| if c < cols { (taps.valid)(j0 + c) } else { 0..0 });
+        for pi in 0..passes {
+            let uncached;
+            let p = match cached.get(pi) {
+                Some(p) => p,
+                None => {
+                    uncached = pass(pi);
+                    &uncached
+                }
+            };
+            let (cols, valid) = (p.cols, &p.valid);
+            let ys: [*mut f32; MAX_COLS] = std::array::from_fn(|c| y.wrapping_add(p.out[c] + blk * BLOCK));
             // The parts between consecutive interval ends, each run on the columns that read it.
             let mut ends = [0usize; 2 * MAX_COLS];
             for (e, v) in ends.chunks_mut(2).zip(&valid[..cols]) {
@@ -346,15 +365,16 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
                 };
                 let mut active = 0;
                 for c in (0..cols).filter(|&c| valid[c].start <= q0 && q1 <= valid[c].end) {
-                    (tile.xa[active], tile.xb[active], tile.y[active]) = (xa[c].wrapping_add(q0 * pa), xb[c].wrapping_add(q0 * pb), ys[c]);
+                    (tile.xa[active], tile.xb[active], tile.y[active]) =
+                        (p.xa[c].wrapping_add(q0 * pa), p.xb[c].wrapping_add(q0 * pb), ys[c]);
                     active += 1;
                 }
                 if active == 0 {
                     continue;
                 }
-                // SAFETY: the first `active` pointers of each array are columns of
-                // `j0..j0 + cols` at part `q0`, which they read up to part `q1`: inside their
-                // runs and outputs, bounds-checked above; the block holds `kk · 32` weights.
+                // SAFETY: the first `active` pointers of each array are columns of the pass at
+                // part `q0`, which they read up to part `q1`: inside their runs and outputs,
+                // bounds-checked above; the block holds `kk · 32` weights.
                 unsafe {
                     match kernel {
                         #[cfg(target_arch = "x86_64")]
@@ -363,9 +383,31 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
                     }
                 }
             }
-            j0 += cols;
         }
     }
+}
+
+/// Passes whose columns [`gemm_columns`] looks up once per call rather than once per block.
+const CACHED_PASSES: usize = 8;
+
+/// One column pass: up to [`MAX_COLS`] columns' input runs, output offsets (of block 0) and
+/// valid parts; entries past `cols` repeat the last column (the kernel does not read them).
+struct Pass {
+    cols: usize,
+    xa: [*const f32; MAX_COLS],
+    xb: [*const f32; MAX_COLS],
+    out: [usize; MAX_COLS],
+    valid: [Range<usize>; MAX_COLS],
+}
+
+impl Pass {
+    const EMPTY: Pass = Pass {
+        cols: 0,
+        xa: [std::ptr::null(); MAX_COLS],
+        xb: [std::ptr::null(); MAX_COLS],
+        out: [0; MAX_COLS],
+        valid: [const { 0..0 }; MAX_COLS],
+    };
 }
 
 /// One kernel call: a block's weights for the parts of `a` and `b` it reduces, and per column
@@ -584,12 +626,20 @@ mod tests {
         }
     }
 
-    /// Both kernels, on columns scattered over two inputs, against the f64 sum.
+    /// Both kernels, on columns scattered over two inputs, against the f64 sum (121 columns:
+    /// more passes than are looked up once per call).
     #[test]
     fn matches_the_f64_reference_on_every_column_count_and_block_tail() {
-        for &(m, n, ka, kb) in
-            &[(64, 40, 192, 0), (256, 10, 768, 0), (2, 40, 64, 0), (33, 7, 5, 4), (130, 13, 9, 9), (16, 1, 3, 0), (200, 25, 17, 3)]
-        {
+        for &(m, n, ka, kb) in &[
+            (64, 40, 192, 0),
+            (256, 10, 768, 0),
+            (2, 40, 64, 0),
+            (33, 7, 5, 4),
+            (130, 13, 9, 9),
+            (16, 1, 3, 0),
+            (200, 25, 17, 3),
+            (48, 121, 7, 2),
+        ] {
             let k = ka + kb;
             let w: Vec<f32> = (0..m * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
             // Column j's runs start at 3j + 1 in `a` and 2j in `b` (overlapping, as a conv's do).
