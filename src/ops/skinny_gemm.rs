@@ -321,9 +321,15 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
         }
     };
     let cached: [Pass; CACHED_PASSES] = std::array::from_fn(|pi| if pi < passes { pass(pi) } else { Pass::EMPTY });
-    for blk in blocks {
-        let wb = &w[blk * kk * BLOCK..][..kk * BLOCK];
-        let lanes = (m - blk * BLOCK).min(BLOCK);
+    // With few columns, two blocks at a time: each broadcast input then feeds four FMAs.
+    // (In one process, K = 5, 100 steps, ms per step: f32 0.480 → 0.435 and 0.522 → 0.456, the
+    // two blocks' weights streaming side by side; f16 0.326 / 0.327 and 0.333 / 0.322.)
+    let pairs = kernel == Kernel::Avx512 && step <= MAX_COLS_PAIR;
+    let mut blk = blocks.start;
+    while blk < blocks.end {
+        let nb = if pairs && blk + 1 < blocks.end { 2 } else { 1 };
+        let wb = &w[blk * kk * BLOCK..][..nb * kk * BLOCK];
+        let lanes = (m - blk * BLOCK).min(nb * BLOCK);
         for pi in 0..passes {
             let uncached;
             let p = match cached.get(pi) {
@@ -362,6 +368,7 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
                     y: [std::ptr::null_mut(); MAX_COLS],
                     lanes,
                     add: !whole,
+                    second: (nb == 2).then_some(kk * BLOCK),
                 };
                 let mut active = 0;
                 for c in (0..cols).filter(|&c| valid[c].start <= q0 && q1 <= valid[c].end) {
@@ -384,8 +391,12 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
                 }
             }
         }
+        blk += nb;
     }
 }
+
+/// Most columns of a call on two blocks (4 accumulators each).
+const MAX_COLS_PAIR: usize = 6;
 
 /// Passes whose columns [`gemm_columns`] looks up once per call rather than once per block.
 const CACHED_PASSES: usize = 8;
@@ -424,6 +435,9 @@ struct Tile<E> {
     lanes: usize,
     /// Whether the sums are added to the outputs rather than stored.
     add: bool,
+    /// A second block (channels 32–63 of `lanes`), this many weights after the first (its
+    /// `wa` and `wb` as far after theirs); only the AVX-512 kernel takes one.
+    second: Option<usize>,
 }
 
 /// The kernel without AVX-512, column by column.
@@ -431,6 +445,7 @@ struct Tile<E> {
 /// # Safety
 /// As for [`avx512::tile`].
 unsafe fn tile_portable<E: Weight>(t: &Tile<E>, cols: usize) {
+    assert!(t.second.is_none(), "skinny gemm: the portable kernel runs one block");
     for c in 0..cols {
         let mut acc = [0f32; BLOCK];
         for (x, len, w) in [(t.xa[c], t.ka, t.wa), (t.xb[c], t.kb, t.wb)] {
@@ -471,6 +486,16 @@ mod avx512 {
     pub unsafe fn tile<E: Weight>(t: &Tile<E>, cols: usize) {
         // SAFETY: the contract above, passed on.
         unsafe {
+            if let Some(stride) = t.second {
+                return match cols {
+                    1 => pair_n::<1, E>(t, stride),
+                    2 => pair_n::<2, E>(t, stride),
+                    3 => pair_n::<3, E>(t, stride),
+                    4 => pair_n::<4, E>(t, stride),
+                    5 => pair_n::<5, E>(t, stride),
+                    _ => pair_n::<6, E>(t, stride),
+                };
+            }
             match cols {
                 1 => cols_n::<1, E>(t),
                 2 => cols_n::<2, E>(t),
@@ -507,6 +532,38 @@ mod avx512 {
         }
     }
 
+    /// `NJ` columns × 64 channels (the tile's two blocks) in `4·NJ` accumulators.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn pair_n<const NJ: usize, E: Weight>(t: &Tile<E>, stride: usize) {
+        let mut acc = [[_mm512_setzero_ps(); 4]; NJ];
+        let xa: [*const f32; NJ] = std::array::from_fn(|c| t.xa[c]);
+        let xb: [*const f32; NJ] = std::array::from_fn(|c| t.xb[c]);
+        for (x, len, w) in [(&xa, t.ka, t.wa), (&xb, t.kb, t.wb)] {
+            for p in 0..len {
+                // SAFETY: row p of this run's part of both blocks, and float p of each column's run.
+                unsafe {
+                    let rows = [w.add(p * BLOCK), w.add(stride + p * BLOCK)];
+                    for row in rows {
+                        let ahead = (row as *const i8).wrapping_add(PREFETCH_BYTES);
+                        for line in 0..size_of::<E>() / 2 {
+                            _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64 * line));
+                        }
+                    }
+                    let ((w0, w1), (w2, w3)) = (load_row(rows[0]), load_row(rows[1]));
+                    for (a, xc) in acc.iter_mut().zip(x) {
+                        let v = _mm512_set1_ps(*xc.add(p));
+                        a[0] = _mm512_fmadd_ps(w0, v, a[0]);
+                        a[1] = _mm512_fmadd_ps(w1, v, a[1]);
+                        a[2] = _mm512_fmadd_ps(w2, v, a[2]);
+                        a[3] = _mm512_fmadd_ps(w3, v, a[3]);
+                    }
+                }
+            }
+        }
+        // SAFETY: as for `cols_n`'s stores, over the pair's `lanes` (≤ 64) channels.
+        unsafe { store::<NJ, 4>(t, &mut acc) };
+    }
+
     /// `NJ` columns × 32 channels in `2·NJ` accumulators.
     #[target_feature(enable = "avx512f")]
     unsafe fn cols_n<const NJ: usize, E: Weight>(t: &Tile<E>) {
@@ -533,19 +590,34 @@ mod avx512 {
                 }
             }
         }
-        let lo = t.lanes.min(L);
-        let mask = |n: usize| if n >= L { 0xFFFF } else { ((1u32 << n) - 1) as __mmask16 };
-        let (m0, m1) = (mask(lo), mask(t.lanes - lo));
+        // SAFETY: passed on (the column's `lanes` outputs are writable).
+        unsafe { store::<NJ, 2>(t, &mut acc) };
+    }
+
+    /// Stores (or, with `t.add`, adds) the `NJ` columns' `R` registers of sums to their first
+    /// `t.lanes` outputs.
+    ///
+    /// # Safety
+    /// AVX-512F must be present and each column's `lanes` outputs readable and writable.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn store<const NJ: usize, const R: usize>(t: &Tile<impl Weight>, acc: &mut [[__m512; R]; NJ]) {
+        let masks: [__mmask16; R] = std::array::from_fn(|i| match t.lanes.saturating_sub(i * L) {
+            n if n >= L => 0xFFFF,
+            n => ((1u32 << n) - 1) as __mmask16,
+        });
         for (a, &y) in acc.iter_mut().zip(&t.y) {
-            // SAFETY: the column's `lanes` outputs are writable; masked lanes are not touched.
-            unsafe {
-                if t.add {
-                    a[0] = _mm512_add_ps(a[0], _mm512_maskz_loadu_ps(m0, y));
-                    a[1] = _mm512_add_ps(a[1], _mm512_maskz_loadu_ps(m1, y.wrapping_add(L)));
+            for (a, (i, &m)) in a.iter_mut().zip(masks.iter().enumerate()) {
+                // (`wrapping_add`: past `lanes` this address may lie past the output; masked
+                // lanes are not touched.)
+                let y = y.wrapping_add(i * L);
+                // SAFETY: the lanes `m` selects are among the column's `lanes` outputs.
+                unsafe {
+                    if t.add {
+                        *a = _mm512_add_ps(*a, _mm512_maskz_loadu_ps(m, y));
+                    }
+                    _mm512_mask_storeu_ps(y, m, *a);
                 }
-                _mm512_mask_storeu_ps(y, m0, a[0]);
-                // (`wrapping_add`: with `lanes ≤ 16` this address may lie past the output.)
-                _mm512_mask_storeu_ps(y.wrapping_add(L), m1, a[1]);
             }
         }
     }
@@ -561,11 +633,20 @@ mod tests {
 
     /// Skipped parts of the runs are never read (they hold NaN here) and the sum over the valid
     /// parts is exact to f32 (against f64); with f16 weights it is the f32 kernel's on the
-    /// f16-rounded weights, bit for bit; columns with no valid part are zero.
+    /// f16-rounded weights, bit for bit; columns with no valid part are zero. (≤ 6 columns of
+    /// 40 and 96 channels: blocks in pairs, one with an 8-channel second block.)
     #[test]
     fn skips_the_zero_taps_and_widens_f16_weights_exactly() {
         // (channels, columns, run parts, floats per part of `a` and of `b`)
-        for &(m, n, count, pa, pb) in &[(64, 12, 3, 16, 0), (40, 7, 3, 5, 4), (256, 10, 3, 32, 32), (32, 5, 5, 3, 0), (33, 13, 2, 1, 2)] {
+        for &(m, n, count, pa, pb) in &[
+            (64, 12, 3, 16, 0),
+            (40, 7, 3, 5, 4),
+            (256, 10, 3, 32, 32),
+            (32, 5, 5, 3, 0),
+            (33, 13, 2, 1, 2),
+            (96, 6, 3, 8, 8),
+            (40, 6, 3, 5, 4),
+        ] {
             let (ka, kb) = (count * pa, count * pb);
             let k = ka + kb;
             // Column j reads parts lo(j)..hi(j): every interval, the empty one included.
@@ -627,7 +708,8 @@ mod tests {
     }
 
     /// Both kernels, on columns scattered over two inputs, against the f64 sum (121 columns:
-    /// more passes than are looked up once per call).
+    /// more passes than are looked up once per call; 6 columns of 130 channels: two pairs of
+    /// blocks and a 2-channel tail).
     #[test]
     fn matches_the_f64_reference_on_every_column_count_and_block_tail() {
         for &(m, n, ka, kb) in &[
@@ -639,6 +721,7 @@ mod tests {
             (16, 1, 3, 0),
             (200, 25, 17, 3),
             (48, 121, 7, 2),
+            (130, 6, 9, 9),
         ] {
             let k = ka + kb;
             let w: Vec<f32> = (0..m * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
