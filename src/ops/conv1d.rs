@@ -257,14 +257,29 @@ pub unsafe fn conv1d_channels(
     // SAFETY: passed on from the caller (channels `ch` of `y` are this thread's).
     unsafe {
         with_output(rows, op.cout, t, ch, y, y_len, y_layout, scratch, &epi, |out, len, at| {
-            skinny_gemm::gemm_columns(p.kernel, p.packed, op.cout, blocks, rows * t, &ra, &rb, &taps, out, len, |j| at(j / t, j % t));
+            skinny_gemm::gemm_columns(p.kernel, p.packed, op.cout, blocks, rows * t, &ra, &rb, &taps, out, len, |j| at.at(j / t, j % t));
         })
     }
 }
 
+/// Where time `tt` of row `r` of a channels-last output starts: `(r·(t + 2·pad) + pad + tt)·cout`.
+#[derive(Clone, Copy)]
+struct OutRows {
+    t: usize,
+    pad: usize,
+    cout: usize,
+}
+
+impl OutRows {
+    #[inline]
+    fn at(self, r: usize, tt: usize) -> usize {
+        (r * (self.t + 2 * self.pad) + self.pad + tt) * self.cout
+    }
+}
+
 /// Runs `gemm(out, out_len, at)`, which writes the 32-channel blocks covering `ch` (exactly `ch`,
-/// as [`is_part`] has it) of every row and time (`at(r, t)` is the offset of time `t` of row `r`,
-/// channel 0) into a channels-last output, then the epilogue:
+/// as [`is_part`] has it) of every row and time (`at.at(r, t)` is the offset of time `t` of row
+/// `r`, channel 0) into a channels-last output, then the epilogue:
 /// straight into `y` if it is channels-last, else into a copy in `scratch` that is then
 /// transposed into `y`.
 ///
@@ -281,20 +296,18 @@ unsafe fn with_output(
     y_layout: SeqLayout,
     scratch: &mut [f32],
     epi: &Epilogue,
-    gemm: impl FnOnce(*mut f32, usize, &dyn Fn(usize, usize) -> usize),
+    gemm: impl FnOnce(*mut f32, usize, OutRows),
 ) {
     assert!(y_len >= rows * y_layout.row_len(cout, t), "conv1d: output too small");
     let (stage, tmp) = scratch.split_at_mut(rows * t * cout);
     match y_layout {
         SeqLayout::ChannelsLast { pad } => {
-            let at = move |r: usize, tt: usize| (r * (t + 2 * pad) + pad + tt) * cout;
-            gemm(y, y_len, &at);
+            gemm(y, y_len, OutRows { t, pad, cout });
             // SAFETY: rows of `t + 2·pad` steps of `cout` floats inside `y`; channels `ch` are ours.
             unsafe { epilogue(epi, rows, t, cout, ch, y.add(pad * cout), (t + 2 * pad) * cout, tmp) };
         }
         SeqLayout::ChannelsFirst => {
-            let at = |r: usize, tt: usize| (r * t + tt) * cout;
-            gemm(stage.as_mut_ptr(), stage.len(), &at);
+            gemm(stage.as_mut_ptr(), stage.len(), OutRows { t, pad: 0, cout });
             // SAFETY: `stage` is `[rows, t, cout]`, this thread's.
             unsafe { epilogue(epi, rows, t, cout, ch.clone(), stage.as_mut_ptr(), t * cout, tmp) };
             for r in 0..rows {
@@ -564,7 +577,7 @@ pub unsafe fn conv_transpose1d_channels(
                 w0 += phase_len;
                 let q = ph.outputs;
                 let runs = Runs { x: x.data, len: kk, at: |j| if kk == 0 { 0 } else { x.at(j / q, (j % q) as isize + ph.shift) } };
-                let output = |j: usize| at(j / q, (j % q) * op.stride + ph.phase);
+                let output = |j: usize| at.at(j / q, (j % q) * op.stride + ph.phase);
                 let (no_b, all) = (skinny_gemm::no_runs(), skinny_gemm::all_taps());
                 skinny_gemm::gemm_columns(p.kernel, w, op.cout, blocks.clone(), rows * q, &runs, &no_b, &all, out, len, output);
             }
