@@ -5,7 +5,7 @@
 //! denoiser row is its own sample), so each core runs all N steps on its share of the K rows,
 //! with no synchronisation inside the loop. Per-op splitting through rayon was tried first and
 //! lost: the denoiser's ops take 10–80 µs, comparable to waking a sleeping worker thread. With
-//! at most [`TEAM_MAX_ROWS`] rows (one core would idle, or both would stream all the weights for
+//! at most [`team_max_rows`] rows (one core would idle, or both would stream all the weights for
 //! a few rows) the two cores instead run the loop as a team that splits each convolution's
 //! output channels and meets at a spinning barrier after every op ([`denoise_team`]).
 //!
@@ -322,13 +322,18 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
 
 /// Up to this many rows the denoising loop runs as a team (channels split per op); above it,
 /// rows split between the cores (each part runs every op on its rows, no synchronisation).
-/// Measured (paper preset, 100 steps, ms per step, team vs rows, alternating prediction by
-/// prediction on one predictor, medians of 10–20 each): K = 4 0.43 vs 0.47, K = 5 0.48 vs 0.49
-/// and 0.57 vs 0.57–0.59 (a busier moment), K = 6 0.63 vs 0.61, K = 8 0.87 vs 0.72; in full
-/// bench runs K = 1–3 25–40 vs 50–60 ms per 100 steps. Up to K = 4 each core streaming half of
-/// the ≈ 9 MB of weights per step outweighs meeting 36 times a step; at K = 5 the two tie, and
-/// beyond it the arithmetic dominates and the row split needs no meetings.
-pub const TEAM_MAX_ROWS: usize = 4;
+/// The team halves the weights each core streams per step at the cost of meeting 36 times a
+/// step; f16 weights already halve the stream. Measured in session 5 (paper preset, 100 steps,
+/// ms per step, rows vs team, alternating prediction by prediction on one predictor, medians of
+/// 12): f32 K = 2 0.341 vs 0.294, K = 3 0.369 vs 0.340, K = 4 0.384 vs 0.397 and 0.379 vs 0.402,
+/// K = 5 0.412 vs 0.451; f16 K = 2 0.228 vs 0.228, K = 3 0.238 vs 0.278, K = 4 0.240 vs 0.349,
+/// K = 5 0.294 vs 0.412. (Session 4, before the paired blocks and f16: the team up to K = 4.)
+pub fn team_max_rows(weights: Precision) -> usize {
+    match weights {
+        Precision::F32 => 3,
+        Precision::F16 => 2,
+    }
+}
 
 /// Two threads meeting between ops. They spin rather than sleep: the denoiser's ops take
 /// 10–80 µs, and waking a sleeping thread costs about as much (the per-op rayon split that
@@ -497,7 +502,7 @@ impl CpuBackend {
         let all_ops = plan.encoder.iter().chain(&plan.step).chain(&plan.finish);
         let len = all_ops.map(|op| scratch_len(op, max_rows, threads)).max().unwrap_or(0);
         // The second scratch serves half the rows of a row split, or all of a team's.
-        let second_rows = max_rows.div_ceil(2).max(max_rows.min(TEAM_MAX_ROWS));
+        let second_rows = max_rows.div_ceil(2).max(max_rows.min(team_max_rows(options.denoiser_weights)));
         let step_len = plan.step.iter().map(|op| scratch_len(op, second_rows, 1)).max().unwrap_or(0);
         let mut packed = vec![None; plan.params.len()];
         if conv2d_direct::available() {
@@ -564,7 +569,7 @@ impl Backend for CpuBackend {
         let t = plan.waypoints;
         trajectory::init_sample(req.noise, rows, t, &mut self.bufs[plan.sample]);
         let per = 2 * t;
-        if !req.coefs.is_empty() && self.threads >= 2 && rows <= TEAM_MAX_ROWS {
+        if !req.coefs.is_empty() && self.threads >= 2 && rows <= team_max_rows(self.options.denoiser_weights) {
             // One raw pointer per buffer, taken once and shared by both members' views.
             let raw: Vec<(*mut f32, usize)> = self.bufs.iter_mut().map(|b| (b.as_mut_ptr(), b.len())).collect();
             let slots = || -> Vec<Slot> { raw.iter().map(|&(ptr, len)| Slot::Raw(ptr, len)).collect() };

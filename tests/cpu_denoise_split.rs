@@ -1,19 +1,20 @@
 //! The CPU executor shares the denoising loop between two cores in two ways: up to
-//! `TEAM_MAX_ROWS` rows as a team that splits every convolution's output channels, above it by
-//! rows.
+//! `team_max_rows` rows as a team that splits every convolution's output channels, above it by
+//! rows (with f32 and with f16 denoiser weights, whose thresholds differ).
 //! Both must compute every row exactly as one core alone would: noise is keyed by the global row
 //! and no op mixes rows, so the first rows of a larger K are the rows of a smaller K.
 
-use topodiffuser::cpu::TEAM_MAX_ROWS;
+use topodiffuser::cpu::team_max_rows;
 use topodiffuser::weights::WeightSource;
-use topodiffuser::{BackendChoice, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
+use topodiffuser::{BackendChoice, CpuOptions, ModelConfig, Noise, Precision, PredictOptions, Prediction, Predictor};
 
-fn predict(pool: &rayon::ThreadPool, k: usize) -> Prediction {
+fn predict(pool: &rayon::ThreadPool, k: usize, weights: Precision) -> Prediction {
     pool.install(|| {
         // The compact preset has the paper's U-Net (64/128/256 channels), so the team splits
         // its 128- and 256-channel convs; random weights exercise every path the same way.
         let cfg = ModelConfig::preset("compact").unwrap();
-        let mut p = Predictor::from_source(cfg.clone(), &WeightSource::init(3), false, BackendChoice::Cpu, k).unwrap();
+        let cpu = CpuOptions { denoiser_weights: weights };
+        let mut p = Predictor::from_source_with(cfg.clone(), &WeightSource::init(3), false, BackendChoice::Cpu, k, cpu).unwrap();
         let bev = topodiffuser::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
         p.predict(&bev, &PredictOptions { samples: k, steps: 4, noise: Noise::Seeded(7) }).unwrap()
     })
@@ -23,23 +24,26 @@ fn predict(pool: &rayon::ThreadPool, k: usize) -> Prediction {
 fn team_row_split_and_one_core_compute_the_same_rows() {
     let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    let team = predict(&two, TEAM_MAX_ROWS);
-    let rows = predict(&two, TEAM_MAX_ROWS + 1);
-    let alone = predict(&one, TEAM_MAX_ROWS + 1);
-    let per = team.sample_norm.len();
-    assert_eq!(per, TEAM_MAX_ROWS * 8 * 2);
-    // The skinny GEMM and the epilogue compute every output in the same order whatever the rows
-    // and channels a part holds, so the three agree to the bit; the tolerance only bounds it.
-    let tol = 1e-6;
-    for (name, a, b) in [
-        ("team vs row split", &team.sample_norm[..], &rows.sample_norm[..per]),
-        ("row split vs one core", &rows.sample_norm[..], &alone.sample_norm[..]),
-        ("team first ε̂ vs one core", &team.first_eps[..], &alone.first_eps[..per]),
-    ] {
-        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
-        assert!(worst <= tol, "{name}: max |Δ| = {worst}");
+    for weights in [Precision::F32, Precision::F16] {
+        let k = team_max_rows(weights);
+        let team = predict(&two, k, weights);
+        let rows = predict(&two, k + 1, weights);
+        let alone = predict(&one, k + 1, weights);
+        let per = team.sample_norm.len();
+        assert_eq!(per, k * 8 * 2);
+        // The skinny GEMM and the epilogue compute every output in the same order whatever the rows
+        // and channels a part holds, so the three agree to the bit; the tolerance only bounds it.
+        let tol = 1e-6;
+        for (name, a, b) in [
+            ("team vs row split", &team.sample_norm[..], &rows.sample_norm[..per]),
+            ("row split vs one core", &rows.sample_norm[..], &alone.sample_norm[..]),
+            ("team first ε̂ vs one core", &team.first_eps[..], &alone.first_eps[..per]),
+        ] {
+            let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+            assert!(worst <= tol, "{weights} {name}: max |Δ| = {worst}");
+        }
+        // The check is not vacuous: the denoised rows moved away from their noise and differ.
+        assert!(team.sample_norm.iter().any(|v| v.abs() > 0.1));
+        assert!(team.sample_norm[..16] != team.sample_norm[16..32]);
     }
-    // The check is not vacuous: the denoised rows moved away from their noise and differ.
-    assert!(team.sample_norm.iter().any(|v| v.abs() > 0.1));
-    assert!(team.sample_norm[..16] != team.sample_norm[16..32]);
 }

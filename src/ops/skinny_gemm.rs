@@ -287,6 +287,11 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
     assert!(blocks.end <= m.div_ceil(BLOCK) && w.len() >= blocks.end * kk * BLOCK, "skinny gemm: packed weights too small");
     let ch_end = m.min(blocks.end * BLOCK);
     let within = |start: usize, len: usize, end: usize| start.checked_add(len).is_some_and(|e| e <= end);
+    assert!(taps.count < 128, "skinny gemm: {} parts per run (at most 127)", taps.count);
+    // Where the columns' valid intervals start and end: the reduction is cut there for every
+    // pass alike, so that a column's partial sums come in the same order whichever columns
+    // share its pass (the team, the row split and one core then agree to the bit).
+    let mut cuts = 0u128;
     for j in 0..n {
         assert!(
             within(a.start(j), a.len, a.x.len()) && within(b.start(j), b.len, b.x.len()),
@@ -295,7 +300,19 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
         assert!(within(out(j), ch_end, y_len), "skinny gemm: column {j} writes past the output");
         let v = (taps.valid)(j);
         assert!(v.start <= v.end && v.end <= taps.count, "skinny gemm: column {j}'s valid parts {v:?} are not among {}", taps.count);
+        cuts |= (1 << v.start) | (1 << v.end);
     }
+    let segments = || {
+        let mut rest = cuts & cuts.wrapping_sub(1);
+        let mut q0 = cuts.trailing_zeros() as usize;
+        std::iter::from_fn(move || {
+            (rest != 0).then(|| {
+                let q1 = rest.trailing_zeros() as usize;
+                rest &= rest - 1;
+                (std::mem::replace(&mut q0, q1), q1)
+            })
+        })
+    };
     assert!(
         taps.count > 0 && a.len.is_multiple_of(taps.count) && b.len.is_multiple_of(taps.count),
         "skinny gemm: runs of {} and {} do not split into {} parts",
@@ -341,23 +358,16 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
             };
             let (cols, valid) = (p.cols, &p.valid);
             let ys: [*mut f32; MAX_COLS] = std::array::from_fn(|c| y.wrapping_add(p.out[c] + blk * BLOCK));
-            // The parts between consecutive interval ends, each run on the columns that read it.
-            let mut ends = [0usize; 2 * MAX_COLS];
-            for (e, v) in ends.chunks_mut(2).zip(&valid[..cols]) {
-                (e[0], e[1]) = (v.start, v.end);
-            }
-            let ends = &mut ends[..2 * cols];
-            ends.sort_unstable();
-            // One interval for all (the common case): stored as summed; else zeroed, then added to.
-            let whole = valid[..cols].iter().all(|v| *v == valid[0]) && !valid[0].is_empty();
+            // One part, which every column reads (the common case): the sums are stored; else
+            // the outputs are zeroed and each part, run on the columns that read it, adds to them.
+            let whole = cuts.count_ones() == 2 && valid[..cols].iter().all(|v| !v.is_empty());
             if !whole {
                 for &yc in &ys[..cols] {
                     // SAFETY: the column's `lanes` outputs of this block, bounds-checked above.
                     unsafe { std::ptr::write_bytes(yc, 0, lanes) };
                 }
             }
-            for seg in ends.windows(2).filter(|s| s[0] < s[1]) {
-                let (q0, q1) = (seg[0], seg[1]);
+            for (q0, q1) in segments() {
                 let mut tile = Tile {
                     wa: wb[q0 * pa * BLOCK..].as_ptr(),
                     wb: wb[(a.len + q0 * pb) * BLOCK..].as_ptr(),
