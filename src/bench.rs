@@ -152,24 +152,67 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
     s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1]
 }
 
+/// The denoiser weight precisions `backend` runs: all asked for on the CPU, f32 elsewhere.
+fn precisions(opts: &BenchOptions, backend: BackendChoice) -> Vec<Precision> {
+    opts.denoiser_weights.iter().copied().filter(|&w| backend == BackendChoice::Cpu || w == Precision::F32).collect()
+}
+
+/// Warm-up, then `opts.iters` timed predictions of one configuration (no peer yet).
+fn time_row(p: &mut Predictor, preset: &str, bev: &[f32], k: usize, n: usize, opts: &BenchOptions) -> Result<BenchRow> {
+    let o = PredictOptions { samples: k, steps: n, noise: Noise::Seeded(0) };
+    for _ in 0..opts.warmup {
+        p.predict(bev, &o)?;
+    }
+    let (mut total, mut enc, mut den) = (Vec::new(), Vec::new(), Vec::new());
+    let mut dispatches = None;
+    for _ in 0..opts.iters {
+        let t = Instant::now();
+        let out = p.predict(bev, &o)?;
+        total.push(t.elapsed().as_secs_f64());
+        enc.push(out.times.encoder_s);
+        den.push(out.times.denoise_s);
+        dispatches = out.dispatches;
+    }
+    let flops = prediction_flops(p.plan(), k, n);
+    let p50 = quantile(&total, 0.5);
+    Ok(BenchRow {
+        backend: p.backend_name(),
+        preset: preset.to_string(),
+        samples: k,
+        steps: n,
+        iters: opts.iters,
+        p50_s: p50,
+        p99_s: quantile(&total, 0.99),
+        max_s: quantile(&total, 1.0),
+        encoder_p50_s: quantile(&enc, 0.5),
+        denoise_p50_s: quantile(&den, 0.5),
+        flops,
+        gflops_per_s: flops / p50 / 1e9,
+        encoder_gflops_per_s: 2.0 * Plan::macs(&p.plan().encoder, k) as f64 / quantile(&enc, 0.5) / 1e9,
+        dispatches,
+        peer: Vec::new(),
+    })
+}
+
 /// Pause after each peer run before our next configuration.
 const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
 
-/// Runs every configuration; one predictor per (backend, preset), built for the largest K.
+/// Runs every configuration; one predictor per (backend, preset, denoiser weight precision),
+/// built for the largest K. A configuration's rows (one per precision) run back to back, then the
+/// peer once for all of them.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
-    let engines: Vec<(BackendChoice, Precision)> = (opts.backends.iter())
-        .flat_map(|&b| opts.denoiser_weights.iter().filter(move |&&w| b == BackendChoice::Cpu || w == Precision::F32).map(move |&w| (b, w)))
-        .collect();
-    let total = engines.len() * opts.presets.len() * opts.samples.len() * opts.steps.len();
+    let engines: usize = opts.backends.iter().map(|&b| precisions(opts, b).len()).sum();
+    let total = engines * opts.presets.len() * opts.samples.len() * opts.steps.len();
     let bar = crate::dataset::progress_bar(opts.progress, total as u64, "bench");
     let mut rows = Vec::new();
     let max_k = opts.samples.iter().copied().max().unwrap_or(1);
-    for &(backend, weights) in &engines {
+    for &backend in &opts.backends {
         for preset in &opts.presets {
             let cfg = ModelConfig::preset(preset)?;
             let source = WeightSource::init(0);
-            let cpu = CpuOptions { denoiser_weights: weights };
-            let mut p = Predictor::from_source_with(cfg.clone(), &source, false, backend, max_k, cpu)?;
+            let mut predictors = (precisions(opts, backend).into_iter())
+                .map(|w| Predictor::from_source_with(cfg.clone(), &source, false, backend, max_k, CpuOptions { denoiser_weights: w }))
+                .collect::<Result<Vec<_>>>()?;
             // The peer reads the very same weights from a file.
             let weights_file = std::env::temp_dir().join(format!("topodiffuser-bench-{preset}-{}.safetensors", std::process::id()));
             if opts.peer.is_some() {
@@ -182,51 +225,24 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
             let bev = rng::init_normals(0, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
             for &k in &opts.samples {
                 for &n in &opts.steps {
-                    let o = PredictOptions { samples: k, steps: n, noise: Noise::Seeded(0) };
-                    for _ in 0..opts.warmup {
-                        p.predict(&bev, &o)?;
+                    let first = rows.len();
+                    for p in &mut predictors {
+                        rows.push(time_row(p, preset, &bev, k, n, opts)?);
+                        bar.inc(1);
                     }
-                    let (mut total, mut enc, mut den) = (Vec::new(), Vec::new(), Vec::new());
-                    let mut dispatches = None;
-                    for _ in 0..opts.iters {
-                        let t = Instant::now();
-                        let out = p.predict(&bev, &o)?;
-                        total.push(t.elapsed().as_secs_f64());
-                        enc.push(out.times.encoder_s);
-                        den.push(out.times.denoise_s);
-                        dispatches = out.dispatches;
-                    }
-                    let mut peer = Vec::new();
                     if let Some(python) = &opts.peer {
-                        peer.push(run_peer(python, &weights_file, k, n, opts, "eager"));
+                        let mut peer = vec![run_peer(python, &weights_file, k, n, opts, "eager")];
                         if opts.peer_compile && (opts.peer_compile_samples.is_empty() || opts.peer_compile_samples.contains(&k)) {
                             peer.push(run_peer(python, &weights_file, k, n, opts, "compile"));
+                        }
+                        for row in &mut rows[first..] {
+                            row.peer = peer.clone();
                         }
                         // The kernel tears the peer's process down (GBs of PyTorch) for a second
                         // or two after it exits; without a pause that lands on our next row (its
                         // encoder measured 136–147 ms against 92–104 ms without the peer).
                         std::thread::sleep(PEER_SETTLE);
                     }
-                    let flops = prediction_flops(p.plan(), k, n);
-                    let p50 = quantile(&total, 0.5);
-                    rows.push(BenchRow {
-                        backend: p.backend_name(),
-                        preset: preset.clone(),
-                        samples: k,
-                        steps: n,
-                        iters: opts.iters,
-                        p50_s: p50,
-                        p99_s: quantile(&total, 0.99),
-                        max_s: quantile(&total, 1.0),
-                        encoder_p50_s: quantile(&enc, 0.5),
-                        denoise_p50_s: quantile(&den, 0.5),
-                        flops,
-                        gflops_per_s: flops / p50 / 1e9,
-                        encoder_gflops_per_s: 2.0 * Plan::macs(&p.plan().encoder, k) as f64 / quantile(&enc, 0.5) / 1e9,
-                        dispatches,
-                        peer,
-                    });
-                    bar.inc(1);
                 }
             }
             if opts.peer.is_some() {
