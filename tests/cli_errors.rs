@@ -209,3 +209,9 @@ fn bad_noise_files_are_refused() {
 fn gpu_backend_name_is_validated() {
     fails_naming(predict(&good(), weights(), &["--backend", "tpu"]), &["backend", "tpu"]);
 }
+
+#[test]
+fn an_unknown_or_misplaced_denoiser_weight_precision_is_refused() {
+    fails_naming(predict(&good(), weights(), &["--backend", "cpu", "--denoiser-weights", "f8"]), &["denoiser-weights", "f8", "f16"]);
+    fails_naming(predict(&good(), weights(), &["--backend", "gpu", "--denoiser-weights", "f16"]), &["denoiser-weights", "cpu"]);
+}
