@@ -201,6 +201,9 @@ const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
 /// built for the largest K. A configuration's rows (one per precision) run back to back, then the
 /// peer once for all of them.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
+    if let Some(b) = opts.backends.iter().find(|&&b| precisions(opts, b).is_empty()) {
+        return Err(crate::error::Error::arg("denoiser-weights", format!("{b:?} runs f32 denoiser weights only (f16 is a cpu option)")));
+    }
     let engines: usize = opts.backends.iter().map(|&b| precisions(opts, b).len()).sum();
     let total = engines * opts.presets.len() * opts.samples.len() * opts.steps.len();
     let bar = crate::dataset::progress_bar(opts.progress, total as u64, "bench");

@@ -214,4 +214,12 @@ fn gpu_backend_name_is_validated() {
 fn an_unknown_or_misplaced_denoiser_weight_precision_is_refused() {
     fails_naming(predict(&good(), weights(), &["--backend", "cpu", "--denoiser-weights", "f8"]), &["denoiser-weights", "f8", "f16"]);
     fails_naming(predict(&good(), weights(), &["--backend", "gpu", "--denoiser-weights", "f16"]), &["denoiser-weights", "cpu"]);
+    let bench = |args: &[&str]| {
+        let out = Command::new(BIN).arg("bench").args(args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(!stderr.contains("panicked"), "panic: {stderr}");
+        (out.status.success(), stderr)
+    };
+    fails_naming(bench(&["--backends", "gpu", "--denoiser-weights", "f16"]), &["denoiser-weights", "f16", "cpu"]);
+    fails_naming(bench(&["--denoiser-weights", "f32,bf16"]), &["denoiser-weights", "bf16"]);
 }

@@ -239,8 +239,8 @@ impl Kernel {
 /// `kernel` is [`Kernel::Avx512`] on a CPU without it.
 ///
 /// # Safety
-/// `y` must be valid for writes of `y_len` floats, and no other thread may access the written
-/// floats (`out(j) + i` for the blocks' channels) while this runs.
+/// `y` must be valid for reads and writes of `y_len` floats, and no other thread may access the
+/// written floats (`out(j) + i` for the blocks' channels) while this runs.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FT: Fn(usize) -> Range<usize>, FY: Fn(usize) -> usize>(
     kernel: Kernel,
@@ -341,6 +341,8 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
     // With few columns, two blocks at a time: each broadcast input then feeds four FMAs.
     // (In one process, K = 5, 100 steps, ms per step: f32 0.480 → 0.435 and 0.522 → 0.456, the
     // two blocks' weights streaming side by side; f16 0.326 / 0.327 and 0.333 / 0.322.)
+    // Pairs on passes of at most 6 whatever the columns (two passes of 5 for 10): no gain, f32
+    // K = 4 and 5, row split or team.
     let pairs = kernel == Kernel::Avx512 && step <= MAX_COLS_PAIR;
     let mut blk = blocks.start;
     while blk < blocks.end {
@@ -391,7 +393,7 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
                 }
                 // SAFETY: the first `active` pointers of each array are columns of the pass at
                 // part `q0`, which they read up to part `q1`: inside their runs and outputs,
-                // bounds-checked above; the block holds `kk · 32` weights.
+                // bounds-checked above; `wb` holds the block's (or pair's) `nb · kk · 32` weights.
                 unsafe {
                     match kernel {
                         #[cfg(target_arch = "x86_64")]
