@@ -201,6 +201,9 @@ const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
 /// built for the largest K. A configuration's rows (one per precision) run back to back, then the
 /// peer once for all of them.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
+    if opts.denoiser_weights.is_empty() {
+        return Err(crate::error::Error::arg("denoiser-weights", "expected at least one of f32, f16"));
+    }
     if let Some(b) = opts.backends.iter().find(|&&b| precisions(opts, b).is_empty()) {
         return Err(crate::error::Error::arg("denoiser-weights", format!("{b:?} runs f32 denoiser weights only (f16 is a cpu option)")));
     }

@@ -8,7 +8,6 @@ use crate::cpu::{CpuBackend, CpuOptions};
 use crate::error::{Error, Result};
 use crate::model::{self, sampler::Schedule};
 use crate::noise::Noise;
-use crate::ops::skinny_gemm::Precision;
 use crate::plan::Plan;
 use crate::weights::{TensorFile, WeightSource};
 
@@ -133,7 +132,7 @@ impl Predictor {
         max_samples: usize,
         cpu: CpuOptions,
     ) -> Result<Self> {
-        if cpu.denoiser_weights != Precision::F32 && backend != BackendChoice::Cpu {
+        if cpu != CpuOptions::default() && backend != BackendChoice::Cpu {
             return Err(Error::arg(
                 "denoiser-weights",
                 format!("{} denoiser weights are an option of the CPU backend; choose backend cpu (got {backend:?})", cpu.denoiser_weights),
@@ -151,7 +150,7 @@ impl Predictor {
             BackendChoice::Gpu => Box::new(crate::gpu::GpuBackend::new(&plan, max_samples)?),
             BackendChoice::Auto => match crate::gpu::auto_backend(&plan, max_samples) {
                 Some(gpu) => Box::new(gpu),
-                None => Box::new(CpuBackend::new(&plan, max_samples)),
+                None => Box::new(CpuBackend::with_options(&plan, max_samples, cpu)),
             },
         };
         Ok(Predictor { config, trained, plan, schedule, coefs: (None, Vec::new()), backend })

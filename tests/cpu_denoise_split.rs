@@ -31,16 +31,17 @@ fn team_row_split_and_one_core_compute_the_same_rows() {
         let alone = predict(&one, k + 1, weights);
         let per = team.sample_norm.len();
         assert_eq!(per, k * 8 * 2);
-        // The skinny GEMM and the epilogue compute every output in the same order whatever the rows
-        // and channels a part holds, so the three agree to the bit; the tolerance only bounds it.
-        let tol = 1e-6;
+        // The skinny GEMM (its reduction cut at the same taps whichever columns share a pass)
+        // and the epilogue compute every output in the same order whatever the rows and channels
+        // a part holds, so the three agree to the bit.
         for (name, a, b) in [
             ("team vs row split", &team.sample_norm[..], &rows.sample_norm[..per]),
             ("row split vs one core", &rows.sample_norm[..], &alone.sample_norm[..]),
             ("team first ε̂ vs one core", &team.first_eps[..], &alone.first_eps[..per]),
         ] {
+            let differ = a.iter().zip(b).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
             let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
-            assert!(worst <= tol, "{weights} {name}: max |Δ| = {worst}");
+            assert_eq!(differ, 0, "{weights} {name}: {differ} values differ (max |Δ| = {worst})");
         }
         // The check is not vacuous: the denoised rows moved away from their noise and differ.
         assert!(team.sample_norm.iter().any(|v| v.abs() > 0.1));

@@ -239,10 +239,14 @@ pub unsafe fn conv1d_channels(
     let b = b.unwrap_or(Last { data: &[], c: 0, t: 0, pad: 0 });
     let rb = Runs { x: b.data, len: op.k * op.cin_b, at: |j| first_tap(&b, j) };
     // Output time `tt` reads input times `tt·s − pad + q`; the taps `q` outside `0..t_in` fall on
-    // zero rows.
+    // zero rows (skipped; a kernel of more than `MAX_TAPS` taps is reduced whole).
+    let skip = op.k <= skinny_gemm::MAX_TAPS;
     let taps = skinny_gemm::Taps {
-        count: op.k,
+        count: if skip { op.k } else { 1 },
         valid: |j: usize| {
+            if !skip {
+                return 0..1;
+            }
             let first = ((j % t) * s) as isize - op.pad as isize;
             (-first).clamp(0, op.k as isize) as usize..(op.t_in as isize - first).clamp(0, op.k as isize) as usize
         },
@@ -700,6 +704,8 @@ mod tests {
             (3, 0, 256, 2, 3, 1, 1, 8, true),
             // Groups of 24 channels, split at 96.
             (6, 2, 192, 4, 3, 1, 1, 8, true),
+            // More taps than the GEMM cuts the reduction at (reduced whole).
+            (2, 1, 8, 3, 129, 1, 64, 1, false),
         ];
         for &(cin_a, cin_b, cout, t_in, k, stride, pad, groups, full) in &cases {
             let t_out = (t_in + 2 * pad - k) / stride + 1;

@@ -14,8 +14,10 @@
 //! channels (2 registers) × up to 12 columns in accumulators over the whole reduction (at
 //! K = 5 the 256-channel ops' 10 columns in one pass, so each weight is read once from L3),
 //! broadcasting one input float per column and reduction step, and re-reads a block
-//! (≤ 200 KB, L2-resident) once per further 12 columns. Without AVX-512 a portable loop over
-//! the same layout runs.
+//! (≤ 200 KB, L2-resident) once per further 12 columns; with at most 6 columns per pass it takes
+//! two blocks at once (64 channels, 4 registers per column: each broadcast feeds four FMAs and
+//! two weight streams run side by side). Without AVX-512 a portable loop over the same layout
+//! runs.
 //!
 //! A convolution's column whose taps fall partly on zero padding skips them ([`Taps`]): the
 //! reduction is cut at the tap boundaries, and each part runs on just the columns that read it
@@ -203,6 +205,9 @@ pub struct Taps<F> {
     pub valid: F,
 }
 
+/// Most parts [`Taps`] may cut the runs into (the cuts are a 128-bit set).
+pub const MAX_TAPS: usize = 127;
+
 /// Every part of every run read.
 pub fn all_taps() -> Taps<fn(usize) -> Range<usize>> {
     Taps { count: 1, valid: |_| 0..1 }
@@ -287,7 +292,7 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
     assert!(blocks.end <= m.div_ceil(BLOCK) && w.len() >= blocks.end * kk * BLOCK, "skinny gemm: packed weights too small");
     let ch_end = m.min(blocks.end * BLOCK);
     let within = |start: usize, len: usize, end: usize| start.checked_add(len).is_some_and(|e| e <= end);
-    assert!(taps.count < 128, "skinny gemm: {} parts per run (at most 127)", taps.count);
+    assert!(taps.count <= MAX_TAPS, "skinny gemm: {} parts per run (at most {MAX_TAPS})", taps.count);
     // Where the columns' valid intervals start and end: the reduction is cut there for every
     // pass alike, so that a column's partial sums come in the same order whichever columns
     // share its pass (the team, the row split and one core then agree to the bit).
@@ -493,34 +498,36 @@ mod avx512 {
     /// # Safety
     /// AVX-512F must be present; for `c < cols`, `xa[c]` and `xb[c]` must be readable for `ka`
     /// and `kb` floats and `y[c]` readable and writable for `lanes` floats; `wa` readable for
-    /// `ka · 32` weights and `wb` for `kb · 32`.
+    /// `ka · 32` weights and `wb` for `kb · 32`; with a second block, `cols` ≤ 6 and the same
+    /// `stride` weights further on as well (`lanes` then up to 64).
     #[target_feature(enable = "avx512f")]
     pub unsafe fn tile<E: Weight>(t: &Tile<E>, cols: usize) {
         // SAFETY: the contract above, passed on.
         unsafe {
             if let Some(stride) = t.second {
+                debug_assert!(cols <= super::MAX_COLS_PAIR, "skinny gemm: {cols} columns on two blocks");
                 return match cols {
-                    1 => pair_n::<1, E>(t, stride),
-                    2 => pair_n::<2, E>(t, stride),
-                    3 => pair_n::<3, E>(t, stride),
-                    4 => pair_n::<4, E>(t, stride),
-                    5 => pair_n::<5, E>(t, stride),
-                    _ => pair_n::<6, E>(t, stride),
+                    1 => cols_n::<1, 4, E>(t, stride),
+                    2 => cols_n::<2, 4, E>(t, stride),
+                    3 => cols_n::<3, 4, E>(t, stride),
+                    4 => cols_n::<4, 4, E>(t, stride),
+                    5 => cols_n::<5, 4, E>(t, stride),
+                    _ => cols_n::<6, 4, E>(t, stride),
                 };
             }
             match cols {
-                1 => cols_n::<1, E>(t),
-                2 => cols_n::<2, E>(t),
-                3 => cols_n::<3, E>(t),
-                4 => cols_n::<4, E>(t),
-                5 => cols_n::<5, E>(t),
-                6 => cols_n::<6, E>(t),
-                7 => cols_n::<7, E>(t),
-                8 => cols_n::<8, E>(t),
-                9 => cols_n::<9, E>(t),
-                10 => cols_n::<10, E>(t),
-                11 => cols_n::<11, E>(t),
-                _ => cols_n::<12, E>(t),
+                1 => cols_n::<1, 2, E>(t, 0),
+                2 => cols_n::<2, 2, E>(t, 0),
+                3 => cols_n::<3, 2, E>(t, 0),
+                4 => cols_n::<4, 2, E>(t, 0),
+                5 => cols_n::<5, 2, E>(t, 0),
+                6 => cols_n::<6, 2, E>(t, 0),
+                7 => cols_n::<7, 2, E>(t, 0),
+                8 => cols_n::<8, 2, E>(t, 0),
+                9 => cols_n::<9, 2, E>(t, 0),
+                10 => cols_n::<10, 2, E>(t, 0),
+                11 => cols_n::<11, 2, E>(t, 0),
+                _ => cols_n::<12, 2, E>(t, 0),
             }
         }
     }
@@ -544,66 +551,39 @@ mod avx512 {
         }
     }
 
-    /// `NJ` columns × 64 channels (the tile's two blocks) in `4·NJ` accumulators.
+    /// `NJ` columns × `R / 2` blocks of 32 channels (the tile's block, and with `R = 4` the
+    /// second one `stride` weights after it) in `R · NJ` accumulators.
     #[target_feature(enable = "avx512f")]
-    unsafe fn pair_n<const NJ: usize, E: Weight>(t: &Tile<E>, stride: usize) {
-        let mut acc = [[_mm512_setzero_ps(); 4]; NJ];
+    unsafe fn cols_n<const NJ: usize, const R: usize, E: Weight>(t: &Tile<E>, stride: usize) {
+        let mut acc = [[_mm512_setzero_ps(); R]; NJ];
         let xa: [*const f32; NJ] = std::array::from_fn(|c| t.xa[c]);
         let xb: [*const f32; NJ] = std::array::from_fn(|c| t.xb[c]);
         for (x, len, w) in [(&xa, t.ka, t.wa), (&xb, t.kb, t.wb)] {
             for p in 0..len {
-                // SAFETY: row p of this run's part of both blocks, and float p of each column's run.
+                // SAFETY: row p of this run's part of each block, and float p of each column's run.
                 unsafe {
-                    let rows = [w.add(p * BLOCK), w.add(stride + p * BLOCK)];
-                    for row in rows {
+                    let mut wv = [_mm512_setzero_ps(); R];
+                    for (b, pair) in wv.chunks_exact_mut(2).enumerate() {
+                        // The weights stream from L3 once per step: ask for them a few rows
+                        // ahead (the hardware prefetchers stop at each 4 KB page).
+                        let row = w.add(b * stride + p * BLOCK);
                         let ahead = (row as *const i8).wrapping_add(PREFETCH_BYTES);
                         for line in 0..size_of::<E>() / 2 {
                             _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64 * line));
                         }
+                        (pair[0], pair[1]) = load_row(row);
                     }
-                    let ((w0, w1), (w2, w3)) = (load_row(rows[0]), load_row(rows[1]));
                     for (a, xc) in acc.iter_mut().zip(x) {
                         let v = _mm512_set1_ps(*xc.add(p));
-                        a[0] = _mm512_fmadd_ps(w0, v, a[0]);
-                        a[1] = _mm512_fmadd_ps(w1, v, a[1]);
-                        a[2] = _mm512_fmadd_ps(w2, v, a[2]);
-                        a[3] = _mm512_fmadd_ps(w3, v, a[3]);
+                        for (a, &w) in a.iter_mut().zip(&wv) {
+                            *a = _mm512_fmadd_ps(w, v, *a);
+                        }
                     }
                 }
             }
         }
-        // SAFETY: as for `cols_n`'s stores, over the pair's `lanes` (≤ 64) channels.
-        unsafe { store::<NJ, 4>(t, &mut acc) };
-    }
-
-    /// `NJ` columns × 32 channels in `2·NJ` accumulators.
-    #[target_feature(enable = "avx512f")]
-    unsafe fn cols_n<const NJ: usize, E: Weight>(t: &Tile<E>) {
-        let mut acc = [[_mm512_setzero_ps(); 2]; NJ];
-        let xa: [*const f32; NJ] = std::array::from_fn(|c| t.xa[c]);
-        let xb: [*const f32; NJ] = std::array::from_fn(|c| t.xb[c]);
-        for (x, len, w) in [(&xa, t.ka, t.wa), (&xb, t.kb, t.wb)] {
-            for p in 0..len {
-                // SAFETY: row p of this run's part of the block, and float p of each column's run.
-                unsafe {
-                    // The weights stream from L3 once per step: ask for them a few rows ahead
-                    // (the hardware prefetchers stop at each 4 KB page).
-                    let row = w.add(p * BLOCK);
-                    let ahead = (row as *const i8).wrapping_add(PREFETCH_BYTES);
-                    for line in 0..size_of::<E>() / 2 {
-                        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64 * line));
-                    }
-                    let (w0, w1) = load_row(row);
-                    for (a, xc) in acc.iter_mut().zip(x) {
-                        let v = _mm512_set1_ps(*xc.add(p));
-                        a[0] = _mm512_fmadd_ps(w0, v, a[0]);
-                        a[1] = _mm512_fmadd_ps(w1, v, a[1]);
-                    }
-                }
-            }
-        }
-        // SAFETY: passed on (the column's `lanes` outputs are writable).
-        unsafe { store::<NJ, 2>(t, &mut acc) };
+        // SAFETY: the column's `lanes` (≤ 16 · R) outputs are readable and writable.
+        unsafe { store::<NJ, R>(t, &mut acc) };
     }
 
     /// Stores (or, with `t.add`, adds) the `NJ` columns' `R` registers of sums to their first
@@ -743,27 +723,33 @@ mod tests {
             let wt = pack_blocked(&w, m, k, BLOCK);
             // Column j writes channels at j·(m + 3) (a gap between columns that must stay NaN).
             let stride = m + 3;
-            for kernel in kernels() {
+            // Without taps, and (where the runs split in three) with three parts of which column
+            // j reads an interval that varies with j (empty for some): the zero-filled outputs
+            // must stay inside the columns too.
+            let splits = ka % 3 == 0 && kb % 3 == 0;
+            for (kernel, parts) in kernels().flat_map(|kernel| [(kernel, 1), (kernel, 3)]).filter(|&(_, parts)| parts == 1 || splits) {
+                let valid = |j: usize| if parts == 1 { 0..1 } else { (j % 3)..(3 - j % 2).max(j % 3) };
+                let taps = Taps { count: parts, valid };
+                let reads = |p: usize, len: usize, j: usize| valid(j).contains(&(p / (len / parts)));
                 let mut y = vec![f32::NAN; n * stride];
                 let (ra, rb) = (Runs { x: &a, len: ka, at: |j| 3 * j + 1 }, Runs { x: &b, len: kb, at: |j| 2 * j });
                 let blocks = 0..m.div_ceil(BLOCK);
                 // SAFETY: `y` is this thread's, `n · stride` floats long.
-                unsafe {
-                    gemm_columns(kernel, Packed::F32(&wt), m, blocks, n, &ra, &rb, &all_taps(), y.as_mut_ptr(), y.len(), |j| j * stride)
-                };
+                unsafe { gemm_columns(kernel, Packed::F32(&wt), m, blocks, n, &ra, &rb, &taps, y.as_mut_ptr(), y.len(), |j| j * stride) };
                 for j in 0..n {
                     for i in 0..m {
-                        let want: f64 = (0..ka).map(|p| w[i * k + p] as f64 * a[3 * j + 1 + p] as f64).sum::<f64>()
-                            + (0..kb).map(|p| w[i * k + ka + p] as f64 * b[2 * j + p] as f64).sum::<f64>();
+                        let want: f64 =
+                            (0..ka).filter(|&p| reads(p, ka, j)).map(|p| w[i * k + p] as f64 * a[3 * j + 1 + p] as f64).sum::<f64>()
+                                + (0..kb).filter(|&p| reads(p, kb, j)).map(|p| w[i * k + ka + p] as f64 * b[2 * j + p] as f64).sum::<f64>();
                         let got = y[j * stride + i] as f64;
                         assert!(
                             (got - want).abs() <= 1e-5 * (k as f64).sqrt() * want.abs().max(1.0),
-                            "{kernel:?} m {m} n {n} k {k} ({i},{j}): {got} vs {want}"
+                            "{kernel:?} {parts} parts m {m} n {n} k {k} ({i},{j}): {got} vs {want}"
                         );
                     }
                     assert!(
                         y[j * stride + m..][..3].iter().all(|v| v.is_nan()),
-                        "{kernel:?} m {m} n {n}: wrote past column {j}'s channels"
+                        "{kernel:?} {parts} parts m {m} n {n}: wrote past column {j}'s channels"
                     );
                 }
             }
