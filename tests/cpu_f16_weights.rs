@@ -6,10 +6,12 @@
 //! the f32 path's, bit for bit; and the option is really applied (the sample differs from f32's).
 //! Asking another backend for it is a typed error.
 
+mod common;
+
 use std::path::PathBuf;
 
-use topodiffuser::weights::TensorFile;
-use topodiffuser::{BackendChoice, CpuOptions, Error, Noise, Precision, PredictOptions, Predictor};
+use common::{trajectory_error, TrainedParity};
+use topodiffuser::{BackendChoice, CpuOptions, Error, Precision, Predictor};
 
 /// Trajectories with f16 denoiser weights against PyTorch's f32, metres: measured 0.64 and
 /// 0.75 mm on the fixture's two scenes (the test prints them), against the f32 path's 1e-4 m.
@@ -21,30 +23,19 @@ fn root() -> PathBuf {
 
 #[test]
 fn f16_denoiser_weights_stay_within_their_tolerance_of_pytorch() {
-    let fixture = TensorFile::open(root().join("tests/fixtures/trained_parity.safetensors")).unwrap();
-    let meta = |k: &str| fixture.metadata[k].clone();
-    let weights = root().join("weights").join(meta("weights_file"));
-    let (samples, steps): (usize, usize) = (meta("samples").parse().unwrap(), meta("steps").parse().unwrap());
-    let load = |w| Predictor::load_with(&weights, None, BackendChoice::Cpu, samples, CpuOptions { denoiser_weights: w }).unwrap();
+    let fixture = TrainedParity::load();
+    let load =
+        |w| Predictor::load_with(&fixture.weights, None, BackendChoice::Cpu, fixture.samples, CpuOptions { denoiser_weights: w }).unwrap();
     let (mut f32p, mut f16p) = (load(Precision::F32), load(Precision::F16));
     assert!(f16p.backend_name().contains("f16"), "{}", f16p.backend_name());
-    let noise = Noise::Supplied {
-        samples,
-        steps,
-        waypoints: f16p.config.waypoints,
-        x_t: fixture.f32_any("x_T").unwrap().1,
-        z: fixture.f32_any("z").unwrap().1,
-    };
-    let opts = PredictOptions { samples, steps, noise };
-    let scenes: usize = meta("n_scenes").parse().unwrap();
+    let opts = fixture.options(f16p.config.waypoints);
     let mut worst = 0f64;
-    for i in 0..scenes {
-        let t = |name: &str| fixture.f32_any(&format!("{name}_{i}")).unwrap().1;
-        let (a, b) = (f32p.predict(&t("bev"), &opts).unwrap(), f16p.predict(&t("bev"), &opts).unwrap());
+    for i in 0..fixture.scenes {
+        let bev = fixture.scene("bev", i);
+        let (a, b) = (f32p.predict(&bev, &opts).unwrap(), f16p.predict(&bev, &opts).unwrap());
         assert_eq!(a.cond, b.cond, "scene {i}: the encoder is f32 in both");
         assert_ne!(a.sample_norm, b.sample_norm, "scene {i}: f16 weights changed nothing");
-        let got: Vec<f64> = b.trajectories.iter().flatten().flatten().copied().collect();
-        let err = got.iter().zip(&t("traj")).map(|(g, w)| (g - *w as f64).abs()).fold(0f64, f64::max);
+        let err = trajectory_error(&b, &fixture.scene("traj", i));
         println!("scene {i}: f16 trajectories within {err:.2e} m of PyTorch f32");
         worst = worst.max(err);
     }

@@ -7,9 +7,9 @@ mod common;
 
 use std::path::PathBuf;
 
-use common::{assert_close, ranked_modes, TRAJ_M};
+use common::{assert_close, ranked_modes, trajectory_error, TrainedParity, TRAJ_M};
 use topodiffuser::weights::TensorFile;
-use topodiffuser::{BackendChoice, Noise, PredictOptions, Predictor};
+use topodiffuser::{BackendChoice, PredictOptions, Predictor};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -17,36 +17,24 @@ fn root() -> PathBuf {
 
 #[test]
 fn shipped_weights_match_pytorch_on_test_scenes() {
-    let fixture = TensorFile::open(root().join("tests/fixtures/trained_parity.safetensors")).unwrap();
-    let meta = |k: &str| fixture.metadata[k].clone();
-    let weights = root().join("weights").join(meta("weights_file"));
-    let mut p = Predictor::load(&weights, None, BackendChoice::Cpu, meta("samples").parse().unwrap()).unwrap();
+    let fixture = TrainedParity::load();
+    let mut p = Predictor::load(&fixture.weights, None, BackendChoice::Cpu, fixture.samples).unwrap();
     assert!(p.trained, "the shipped weights say they are trained");
     assert_eq!(
         p.config.to_json(),
-        topodiffuser::ModelConfig::from_json(&meta("config")).unwrap().to_json(),
+        topodiffuser::ModelConfig::from_json(&fixture.meta("config")).unwrap().to_json(),
         "fixture made from these weights' config"
     );
-    let (samples, steps): (usize, usize) = (meta("samples").parse().unwrap(), meta("steps").parse().unwrap());
-    let noise = Noise::Supplied {
-        samples,
-        steps,
-        waypoints: p.config.waypoints,
-        x_t: fixture.f32_any("x_T").unwrap().1,
-        z: fixture.f32_any("z").unwrap().1,
-    };
-    let scenes: usize = meta("n_scenes").parse().unwrap();
-    assert!(scenes >= 2);
-    for i in 0..scenes {
-        let t = |name: &str| fixture.f32_any(&format!("{name}_{i}")).unwrap().1;
-        let out = p.predict(&t("bev"), &PredictOptions { samples, steps, noise: noise.clone() }).unwrap();
+    let opts = fixture.options(p.config.waypoints);
+    assert!(fixture.scenes >= 2);
+    for i in 0..fixture.scenes {
+        let t = |name: &str| fixture.scene(name, i);
+        let out = p.predict(&t("bev"), &opts).unwrap();
         assert_close(&out.road_map, &t("road_map"), &format!("scene {i} road_map"));
         assert_close(&out.cond, &t("c"), &format!("scene {i} c"));
         assert_close(&out.first_eps, &t("eps0"), &format!("scene {i} eps0"));
         assert_close(&out.sample_norm, &t("x0_norm"), &format!("scene {i} x0_norm"));
-        let want = t("traj");
-        let got: Vec<f64> = out.trajectories.iter().flatten().flatten().copied().collect();
-        let err = got.iter().zip(&want).map(|(a, b)| (a - *b as f64).abs()).fold(0f64, f64::max);
+        let err = trajectory_error(&out, &t("traj"));
         assert!(err <= TRAJ_M, "scene {i} traj: max error {err:.2e} m");
     }
 }

@@ -126,3 +126,56 @@ pub fn ranked_modes(logits: &[f32]) -> Vec<(usize, f64)> {
     modes.sort_by(|a, b| b.1.total_cmp(&a.1));
     modes
 }
+
+/// `tests/fixtures/trained_parity.safetensors` (`train/export_parity.py`): real test scenes,
+/// the noise, and PyTorch's outputs on the shipped weights it names.
+pub struct TrainedParity {
+    pub file: TensorFile,
+    /// The shipped weights file the fixture was made from.
+    pub weights: PathBuf,
+    pub samples: usize,
+    pub steps: usize,
+    pub scenes: usize,
+}
+
+impl TrainedParity {
+    pub fn load() -> TrainedParity {
+        let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+        let file = TensorFile::open(root.join("tests/fixtures/trained_parity.safetensors")).unwrap();
+        let meta = |k: &str| file.metadata[k].clone();
+        TrainedParity {
+            weights: root.join("weights").join(meta("weights_file")),
+            samples: meta("samples").parse().unwrap(),
+            steps: meta("steps").parse().unwrap(),
+            scenes: meta("n_scenes").parse().unwrap(),
+            file,
+        }
+    }
+
+    pub fn meta(&self, key: &str) -> String {
+        self.file.metadata[key].clone()
+    }
+
+    /// Tensor `name` of scene `i` (`bev`, `road_map`, `c`, `eps0`, `x0_norm`, `traj`).
+    pub fn scene(&self, name: &str, i: usize) -> Vec<f32> {
+        self.file.f32_any(&format!("{name}_{i}")).unwrap().1
+    }
+
+    /// The fixture's K, steps and noise.
+    pub fn options(&self, waypoints: usize) -> PredictOptions {
+        let noise = Noise::Supplied {
+            samples: self.samples,
+            steps: self.steps,
+            waypoints,
+            x_t: self.file.f32_any("x_T").unwrap().1,
+            z: self.file.f32_any("z").unwrap().1,
+        };
+        PredictOptions { samples: self.samples, steps: self.steps, noise }
+    }
+}
+
+/// The largest |predicted − wanted| over all waypoint coordinates, metres.
+pub fn trajectory_error(p: &Prediction, want: &[f32]) -> f64 {
+    let got = p.trajectories.iter().flatten().flatten();
+    got.zip(want).map(|(g, w)| (g - *w as f64).abs()).fold(0f64, f64::max)
+}
