@@ -24,7 +24,7 @@ use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
 use crate::ops::conv1d::{self, Seq, SeqLayout};
 use crate::ops::skinny_gemm::{Kernel, Packed, PackedBuf, Precision};
-use crate::ops::{conv2d, conv2d_direct, conv_transpose, linear, trajectory};
+use crate::ops::{conv2d, conv_transpose, linear, trajectory};
 use crate::plan::{Conv1d, ConvTranspose1d, Extent, Op, Plan};
 
 /// What an op needs besides buffers: which rows it runs on and the step's data.
@@ -505,11 +505,9 @@ impl CpuBackend {
         let second_rows = max_rows.div_ceil(2).max(max_rows.min(team_max_rows(options.denoiser_weights)));
         let step_len = plan.step.iter().map(|op| scratch_len(op, second_rows, 1)).max().unwrap_or(0);
         let mut packed = vec![None; plan.params.len()];
-        if conv2d_direct::available() {
-            for op in &plan.encoder {
-                if let Op::Conv2d(c) = op {
-                    packed[c.weight] = Some(PackedBuf::F32(conv2d_direct::pack(c, &plan.params[c.weight].data)));
-                }
+        for op in &plan.encoder {
+            if let Op::Conv2d(c) = op {
+                packed[c.weight] = conv2d::pack(c, &plan.params[c.weight].data).map(PackedBuf::F32);
             }
         }
         for op in &plan.step {

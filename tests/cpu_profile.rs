@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use topodiffuser::ops::conv1d::{Seq, SeqLayout};
 use topodiffuser::ops::skinny_gemm::{Kernel, PackedBuf, Precision};
-use topodiffuser::ops::{conv1d, conv2d, conv2d_direct, conv_transpose, linear};
+use topodiffuser::ops::{conv1d, conv2d, conv2d_direct, conv2d_winograd, conv_transpose, linear};
 use topodiffuser::plan::{Op, Plan};
 use topodiffuser::weights::WeightSource;
 use topodiffuser::{model, ModelConfig};
@@ -31,7 +31,10 @@ fn best_of(reps: usize, mut f: impl FnMut()) -> f64 {
 
 fn describe(op: &Op) -> String {
     match op {
-        Op::Conv2d(c) => format!("conv2d {}→{} k{} s{} @{}×{}", c.cin, c.cout, c.k, c.stride, c.oh, c.ow),
+        Op::Conv2d(c) => {
+            let path = if conv2d_direct::available() && conv2d_winograd::eligible(c) { " (Winograd)" } else { "" };
+            format!("conv2d {}→{} k{} s{} @{}×{}{path}", c.cin, c.cout, c.k, c.stride, c.oh, c.ow)
+        }
         Op::ConvTranspose2d(c) => format!("conv_transpose2d {}→{} @{}×{}", c.cin, c.cout, c.oh, c.ow),
         Op::Linear(l) => format!("linear {}×{}→{}", l.rows, l.inp, l.out),
         Op::Conv1d(c) => format!("conv1d {}+{}→{} k{} t{}", c.cin_a, c.cin_b, c.cout, c.k, c.t_out),
@@ -66,7 +69,7 @@ fn per_op_cpu_times() {
     let mut enc = Vec::new();
     for op in &plan.encoder {
         let packed = match op {
-            Op::Conv2d(c) if conv2d_direct::available() => Some(conv2d_direct::pack(c, p(c.weight))),
+            Op::Conv2d(c) => conv2d::pack(c, p(c.weight)),
             _ => None,
         };
         let t = best_of(5, || match op {

@@ -2,8 +2,8 @@
 
 use rayon::prelude::*;
 
-use super::act;
 use super::gemm::{sgemm, View};
+use super::{act, conv2d_direct, conv2d_winograd};
 use crate::plan::Conv2d;
 
 /// im2col tiles hold at most this many floats (≈ 512 KiB, an L2's worth).
@@ -43,16 +43,31 @@ fn col_len(op: &Conv2d) -> usize {
     }
 }
 
-/// Scratch floats [`conv2d`] needs with `threads` workers (either path).
+/// Scratch floats [`conv2d`] needs with `threads` workers (any path).
 pub fn scratch_len(op: &Conv2d, threads: usize) -> usize {
-    (threads * (col_len(op) + tile_cols(op) * op.cout)).max(super::conv2d_direct::scratch_len(op, threads))
+    let packed =
+        if conv2d_winograd::eligible(op) { conv2d_winograd::scratch_len(op, threads) } else { conv2d_direct::scratch_len(op, threads) };
+    (threads * (col_len(op) + tile_cols(op) * op.cout)).max(packed)
+}
+
+/// `op`'s weights `w [cout, cin, k, k]` packed for the AVX-512 path that runs it (Winograd for the
+/// 3×3 stride-1 convolutions it takes, the direct kernel for other routed ones), or `None`
+/// where that path is missing (no AVX-512F, or an op neither takes): [`conv2d`] then runs im2col
+/// tiles and the `gemm` crate.
+pub fn pack(op: &Conv2d, w: &[f32]) -> Option<Vec<f32>> {
+    if !conv2d_direct::available() {
+        None
+    } else if conv2d_winograd::eligible(op) {
+        Some(conv2d_winograd::pack(op, w))
+    } else {
+        conv2d_direct::route(op).map(|_| conv2d_direct::pack(op, w))
+    }
 }
 
 /// `y = act(conv(x, w) + b + residual)`; `x [cin, h, w]`, `w [cout, cin, k, k]`, `y [cout, oh, ow]`.
 ///
-/// With `packed` (the weights [`super::conv2d_direct::pack`]ed, given only where
-/// [`super::conv2d_direct::available`]) it runs the direct AVX-512 kernel; otherwise im2col tiles
-/// and the `gemm` crate.
+/// With `packed` (the weights as [`pack`] returns them) it runs the AVX-512 path `pack` chose;
+/// otherwise im2col tiles and the `gemm` crate.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(
     op: &Conv2d,
@@ -65,8 +80,11 @@ pub fn conv2d(
     scratch: &mut [f32],
     threads: usize,
 ) {
-    if let (Some(packed), Some(_)) = (packed, super::conv2d_direct::route(op)) {
-        return super::conv2d_direct::conv2d(op, x, packed, b, residual, y, scratch, threads);
+    if let Some(packed) = packed {
+        if conv2d_winograd::eligible(op) {
+            return conv2d_winograd::conv2d(op, x, packed, b, residual, y, scratch, threads);
+        }
+        return conv2d_direct::conv2d(op, x, packed, b, residual, y, scratch, threads);
     }
     let p_all = op.oh * op.ow;
     let kk = op.cin * op.k * op.k;
@@ -179,7 +197,6 @@ pub fn reference(op: &Conv2d, x: &[f32], w: &[f32], b: &[f32], residual: Option<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::conv2d_direct;
     use crate::plan::Act;
     use crate::rng::init_normals;
 
@@ -193,16 +210,24 @@ mod tests {
         let b = init_normals(3, "b", cout);
         let r = with_res.then(|| init_normals(4, "r", cout * oh * ow));
         let want = reference(&op, &x, &wt, &b, r.as_deref());
-        let packed = conv2d_direct::available().then(|| conv2d_direct::pack(&op, &wt));
-        for (path, packed) in [("im2col + gemm", None), ("direct", packed.as_deref())] {
-            if path == "direct" && packed.is_none() {
-                eprintln!("no AVX-512F: the direct conv2d path is not tested on this CPU");
-                continue;
+        // The path `pack` picks, and the direct kernel on its own where Winograd took the op.
+        let mut paths = vec![("im2col + gemm", None)];
+        if conv2d_direct::available() {
+            if conv2d_winograd::eligible(&op) {
+                paths.push(("winograd", pack(&op, &wt)));
             }
+            paths.push(("direct", conv2d_direct::route(&op).map(|_| conv2d_direct::pack(&op, &wt))));
+        } else {
+            eprintln!("no AVX-512F: the direct and Winograd conv2d paths are not tested on this CPU");
+        }
+        for (path, packed) in paths {
             for threads in [1, 2] {
                 let mut y = vec![f32::NAN; cout * oh * ow];
                 let mut s = vec![0f32; scratch_len(&op, threads)];
-                conv2d(&op, &x, &wt, packed, &b, r.as_deref(), &mut y, &mut s, threads);
+                match (path, packed.as_deref()) {
+                    ("direct", Some(p)) => conv2d_direct::conv2d(&op, &x, p, &b, r.as_deref(), &mut y, &mut s, threads),
+                    (_, p) => conv2d(&op, &x, &wt, p, &b, r.as_deref(), &mut y, &mut s, threads),
+                }
                 let max_err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
                 // f32 accumulation against an f64 reference over ≤ 9·cin terms of unit size.
                 assert!(max_err < 1e-4, "{path}: k{k} s{stride} {cin}->{cout} {h}x{w} threads {threads}: max err {max_err}");
@@ -226,6 +251,10 @@ mod tests {
         case(2, 30, 70, 90, 3, 2, Act::Relu, true);
         case(9, 14, 40, 60, 1, 2, Act::Sigmoid, false);
         case(33, 23, 17, 19, 1, 1, Act::Relu, true);
+        // 1×1 blocks of whole lanes with 8 and 4 channels left (12 + 8, 12 + 4), direct and
+        // through the polyphase copy.
+        case(24, 20, 9, 50, 1, 1, Act::Relu, true);
+        case(10, 16, 8, 40, 1, 2, Act::None, false);
         // Stride 2 over several polyphase bands per thread (odd sizes: zero-filled phases).
         case(64, 13, 99, 41, 3, 2, Act::Relu, true);
         case(300, 5, 99, 41, 1, 2, Act::None, true);

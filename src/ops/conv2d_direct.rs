@@ -335,38 +335,10 @@ unsafe fn chunk(
             let call = blk * blocks + i;
             next.issue(call * lines / calls..(call + 1) * lines / calls);
             let q = q0 + i * NR;
-            let k = Kernel {
-                x,
-                g,
-                cin: op.cin,
-                y_plane,
-                q,
-                masks: m,
-                w: w.as_ptr(),
-                b: &b[co0..],
-                co0,
-                residual,
-                out,
-                relu,
-                tail: tail_mask(q1 - q),
-            };
+            let tail = tail_mask(q1 - q);
+            let k = Kernel { x, g, cin: op.cin, y_plane, q, masks: m, w: w.as_ptr(), b: &b[co0..], co0, residual, out, relu, tail };
             // SAFETY: forwarded from this function's contract.
-            unsafe {
-                match rows {
-                    12 => k.run::<12>(),
-                    11 => k.run::<11>(),
-                    10 => k.run::<10>(),
-                    9 => k.run::<9>(),
-                    8 => k.run::<8>(),
-                    7 => k.run::<7>(),
-                    6 => k.run::<6>(),
-                    5 => k.run::<5>(),
-                    4 => k.run::<4>(),
-                    3 => k.run::<3>(),
-                    2 => k.run::<2>(),
-                    _ => k.run::<1>(),
-                }
-            }
+            unsafe { k.run_any(rows, op.k == 1 && tail == u32::MAX) }
         }
     }
     if !matches!(op.act, Act::None | Act::Relu) {
@@ -454,7 +426,112 @@ struct Kernel<'a> {
     tail: u32,
 }
 
+/// One GEMM column block of the Winograd path ([`super::conv2d_winograd`]): for rows `r < rows`
+/// and lanes `l < min(n, 32)`, `out[r·out_plane + q + l] = Σ_ci w[ci·MR + r] · x[ci·x_plane + q + l]`.
+///
+/// # Safety
+/// AVX-512F must be present; `x` holds `cin` rows of `x_plane ≥ q + min(n, 32)` floats, `w` the
+/// block's `cin · MR` packed weights, `out` `rows` rows of `out_plane ≥ q + min(n, 32)` floats,
+/// which no other thread touches.
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn gemm_block(
+    x: *const f32,
+    x_plane: usize,
+    cin: usize,
+    q: usize,
+    n: usize,
+    w: *const f32,
+    rows: usize,
+    out: *mut f32,
+    out_plane: usize,
+) {
+    const ZEROS: [f32; MR] = [0.0; MR];
+    const ALL: [u32; 9] = [u32::MAX; 9];
+    let k = Kernel {
+        x,
+        g: Geometry { x_plane, offset: [0; 9], shift: [(0, 0); 9], taps: 1 },
+        cin,
+        y_plane: out_plane,
+        q,
+        masks: &ALL,
+        w,
+        b: &ZEROS,
+        co0: 0,
+        residual: None,
+        out: super::conv2d::OutPtr(out),
+        relu: false,
+        tail: tail_mask(n),
+    };
+    // SAFETY: forwarded from this function's contract.
+    unsafe { k.run_any(rows, n >= NR) }
+}
+
 impl Kernel<'_> {
+    /// `rows` output channels, through [`Kernel::run_whole`] where `whole` (a 1×1 block whose
+    /// 32 lanes are all pixels) and the channel count has an instance there.
+    ///
+    /// # Safety
+    /// As [`Kernel::run`]'s.
+    unsafe fn run_any(&self, rows: usize, whole: bool) {
+        // SAFETY: forwarded from the caller.
+        unsafe {
+            match (whole, rows) {
+                (true, 12) => self.run_whole::<12>(),
+                (true, 8) => self.run_whole::<8>(),
+                (true, 4) => self.run_whole::<4>(),
+                _ => self.run_dispatch(rows),
+            }
+        }
+    }
+
+    /// [`Kernel::run`] instantiated for `rows` output channels.
+    ///
+    /// # Safety
+    /// As [`Kernel::run`]'s.
+    unsafe fn run_dispatch(&self, rows: usize) {
+        // SAFETY: forwarded from the caller.
+        unsafe {
+            match rows {
+                12 => self.run::<12>(),
+                11 => self.run::<11>(),
+                10 => self.run::<10>(),
+                9 => self.run::<9>(),
+                8 => self.run::<8>(),
+                7 => self.run::<7>(),
+                6 => self.run::<6>(),
+                5 => self.run::<5>(),
+                4 => self.run::<4>(),
+                3 => self.run::<3>(),
+                2 => self.run::<2>(),
+                _ => self.run::<1>(),
+            }
+        }
+    }
+
+    /// [`Kernel::run`] for a 1×1 block whose 32 lanes are all pixels: whole loads, so no mask
+    /// moves into a mask register per input channel (on the port the FMAs use) and no lane test.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_whole<const R: usize>(&self) {
+        use std::arch::x86_64::*;
+        let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        let mut wp = self.w;
+        for ci in 0..self.cin {
+            let src = self.x.wrapping_add(ci * self.g.x_plane + self.q);
+            // SAFETY: all 32 lanes are pixels of the input (the caller's condition).
+            let (v0, v1) = unsafe { (_mm512_loadu_ps(src), _mm512_loadu_ps(src.wrapping_add(16))) };
+            for (r, a) in acc.iter_mut().enumerate() {
+                // SAFETY: `wp` walks the block's `cin·MR` packed weights.
+                let wv = _mm512_set1_ps(unsafe { *wp.add(r) });
+                a[0] = _mm512_fmadd_ps(wv, v0, a[0]);
+                a[1] = _mm512_fmadd_ps(wv, v1, a[1]);
+            }
+            wp = wp.wrapping_add(MR);
+        }
+        // SAFETY: forwarded from the caller.
+        unsafe { self.store::<R>(&acc) };
+    }
+
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn run<const R: usize>(&self) {
@@ -481,6 +558,18 @@ impl Kernel<'_> {
                 wp = wp.wrapping_add(MR);
             }
         }
+        // SAFETY: forwarded from the caller.
+        unsafe { self.store::<R>(&acc) };
+    }
+
+    /// Bias, residual and ReLU on the accumulators, then the block's masked stores.
+    ///
+    /// # Safety
+    /// As [`Kernel::run`]'s.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn store<const R: usize>(&self, acc: &[[std::arch::x86_64::__m512; 2]; R]) {
+        use std::arch::x86_64::*;
         let (m0, m1) = (self.tail as u16, (self.tail >> 16) as u16);
         for (r, a) in acc.iter().enumerate() {
             let at = (self.co0 + r) * self.y_plane + self.q;
@@ -509,6 +598,11 @@ impl Kernel<'_> {
 
     #[cfg(not(target_arch = "x86_64"))]
     unsafe fn run<const R: usize>(&self) {
+        unreachable!("direct conv2d is x86-64 only ({})", R)
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    unsafe fn run_whole<const R: usize>(&self) {
         unreachable!("direct conv2d is x86-64 only ({})", R)
     }
 }

@@ -8,6 +8,7 @@ pub mod act;
 pub mod conv1d;
 pub mod conv2d;
 pub mod conv2d_direct;
+pub mod conv2d_winograd;
 pub mod conv_transpose;
 pub mod gemm;
 pub mod linear;
