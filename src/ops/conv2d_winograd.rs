@@ -23,7 +23,7 @@ use crate::plan::{Act, Conv2d};
 
 /// Tiles per GEMM column block (the direct kernel's 32 lanes).
 const NR: usize = 32;
-/// Floats of one chunk's transformed input (≈ 768 KiB, within L2 with the chunk's `M`).
+/// Floats of one chunk's transformed input (384 KiB: measured against 192 and 768 KiB, docs/PERFORMANCE.md).
 const V_FLOATS: usize = 96 * 1024;
 /// Most tiles per chunk.
 const MAX_TILES: usize = 512;
@@ -72,9 +72,16 @@ pub fn pack(op: &Conv2d, w: &[f32]) -> Vec<f32> {
     u.iter().flat_map(|u| super::skinny_gemm::pack_blocked(u, cout, cin, MR)).collect()
 }
 
+/// Floats between the ξ planes of `rows` rows of `n` tiles in the scratch: one cache line more
+/// than they hold. `V_FLOATS / 16` is a multiple of 4 KiB, so without the line the 16 planes'
+/// stores and loads for one tile would fall in the same L1 set.
+fn v_stride(rows: usize, n: usize) -> usize {
+    rows * n + 16
+}
+
 /// Scratch floats one thread needs: a chunk's `V` and one channel block's `M`.
 fn per_thread(op: &Conv2d) -> usize {
-    16 * (op.cin + MR) * chunk_tiles(op)
+    16 * (v_stride(op.cin, chunk_tiles(op)) + v_stride(MR, chunk_tiles(op)))
 }
 
 /// Scratch floats [`conv2d`] needs with `threads` workers.
@@ -110,7 +117,7 @@ pub fn conv2d(
     let nt = chunk_tiles(op);
     let out = OutPtr(y.as_mut_ptr());
     let work = |tid: usize, s: &mut [f32]| {
-        let (v, m) = s.split_at_mut(16 * op.cin * nt);
+        let (v, m) = s.split_at_mut(16 * v_stride(op.cin, nt));
         let end = ((tid + 1) * per).min(tiles);
         for t0 in (tid * per..end).step_by(nt) {
             let t1 = (t0 + nt).min(end);
@@ -168,6 +175,7 @@ unsafe fn chunk(
     let (h, w, cin, cout) = (op.h, op.w, op.cin, op.cout);
     let (_, tw) = grid(op);
     let n = t1 - t0;
+    let (vs, ms) = (v_stride(cin, n), v_stride(MR, n));
     let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
     let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
     let vp = v.as_mut_ptr();
@@ -214,7 +222,7 @@ unsafe fn chunk(
                 for (c, col) in cols.iter().enumerate() {
                     for (a, &val) in col.iter().enumerate() {
                         // SAFETY: position p + lane < n of row ξ·cin + ci of `v`.
-                        unsafe { _mm512_mask_storeu_ps(vp.add(((4 * a + c) * cin + ci) * n + p), keep, val) };
+                        unsafe { _mm512_mask_storeu_ps(vp.add((4 * a + c) * vs + ci * n + p), keep, val) };
                     }
                 }
             }
@@ -235,7 +243,7 @@ unsafe fn chunk(
                 // SAFETY: V_ξ is `cin` rows of `n` floats; M_ξ is `MR` rows of `n`; the tail mask
                 // keeps the block inside both.
                 unsafe {
-                    conv2d_direct::gemm_block(vp.add(xi * cin * n), n, cin, q, n - q, u, rows, mp.add(xi * MR * n), n);
+                    conv2d_direct::gemm_block(vp.add(xi * vs), n, cin, q, n - q, u, rows, mp.add(xi * ms), n);
                 }
             }
         }
@@ -248,7 +256,7 @@ unsafe fn chunk(
                     let p = p0 + (j - j0);
                     let keep = ((1u32 << (j1 - j).min(16)) - 1) as u16;
                     // SAFETY: positions p + lane < n of rows ξ·MR + r of `m`.
-                    let mv: [__m512; 16] = std::array::from_fn(|xi| unsafe { _mm512_maskz_loadu_ps(keep, mp.add((xi * MR + r) * n + p)) });
+                    let mv: [__m512; 16] = std::array::from_fn(|xi| unsafe { _mm512_maskz_loadu_ps(keep, mp.add(xi * ms + r * n + p)) });
                     let t = |a: usize, bcol: usize| mv[4 * a + bcol];
                     let row0: [__m512; 4] = std::array::from_fn(|c| _mm512_add_ps(_mm512_add_ps(t(0, c), t(1, c)), t(2, c)));
                     let row1: [__m512; 4] = std::array::from_fn(|c| _mm512_sub_ps(_mm512_sub_ps(t(1, c), t(2, c)), t(3, c)));
