@@ -229,8 +229,13 @@ mod tests {
                     (_, p) => conv2d(&op, &x, &wt, p, &b, r.as_deref(), &mut y, &mut s, threads),
                 }
                 let max_err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-                // f32 accumulation against an f64 reference over ≤ 9·cin terms of unit size.
-                assert!(max_err < 1e-4, "{path}: k{k} s{stride} {cin}->{cout} {h}x{w} threads {threads}: max err {max_err}");
+                // f32 accumulation against an f64 reference over ≤ 9·cin terms of unit size;
+                // Winograd's transforms add their own rounding (`conv2d_winograd::tolerance`).
+                let tol = if path == "winograd" { conv2d_winograd::tolerance(cin) } else { 1e-4 };
+                assert!(
+                    max_err < tol,
+                    "{path}: k{k} s{stride} {cin}->{cout} {h}x{w} threads {threads}: max err {max_err} (tolerance {tol})"
+                );
             }
         }
     }

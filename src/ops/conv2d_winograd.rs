@@ -1,18 +1,20 @@
-//! 3×3 stride-1 "same" convolutions by Winograd's minimal filtering F(2×2, 3×3).
+//! 3×3 stride-1 "same" convolutions by Winograd's minimal filtering F(4×4, 3×3).
 //!
-//! Each 2×2 block of output pixels (a *tile*) is computed from the 4×4 input patch around it as
+//! Each 4×4 block of output pixels (a *tile*) is computed from the 6×6 input patch around it as
 //! `Y = Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A` (Lavin & Gray, "Fast Algorithms for Convolutional Neural
-//! Networks", 2016): 16 products per input channel instead of 36, so the reduction over input
-//! channels becomes 16 independent GEMMs, `M_ξ [cout, tiles] = U_ξ [cout, cin] · V_ξ [cin, tiles]`
-//! for the 16 positions ξ of the transformed patch, and 2.25× fewer multiply-adds than the
-//! direct convolution. The transforms only add and subtract (the ½ of `G` is folded into the
-//! weights at load), so the result differs from the direct sum by rounding alone.
+//! Networks", 2016, with their interpolation points 0, ±1, ±2, ∞): 36 products per input channel
+//! for 16 outputs instead of 144, so the reduction over input channels becomes 36 independent
+//! GEMMs, `M_ξ [cout, tiles] = U_ξ [cout, cin] · V_ξ [cin, tiles]` for the 36 positions ξ of the
+//! transformed patch, with 4× fewer multiply-adds than the direct convolution. The result differs
+//! from the direct sum by rounding: a few 1e-6 of the outputs' scale, about ten times F(2×2, 3×3)'s
+//! (measured in the test below; F(2×2, 3×3) was this module's first version, 25–30 % slower).
 //!
 //! Each thread takes a contiguous range of tiles (rows of tiles, flattened) in chunks small
-//! enough that a chunk's transformed input `V [16][cin][n]` stays in L2: it transforms the
-//! chunk's input, then for each block of [`MR`] output channels runs the 16 GEMMs with the direct
+//! enough that a chunk's transformed input `V [36][cin][n]` stays in L2: it transforms the
+//! chunk's input, then for each block of [`MR`] output channels runs the 36 GEMMs with the direct
 //! convolution's register kernel (a 1×1 convolution over `V_ξ`) into a small `M` and transforms
-//! that back into the output, adding bias and residual and applying the ReLU on the way.
+//! that back into the output, adding bias and residual and applying the ReLU on the way. The
+//! transforms run on 16 tiles of a row at a time, one per lane.
 //!
 //! Weights are packed once at load: `U = G g Gᵀ` per (output, input) channel pair, laid out per
 //! ξ as the direct kernel's `[⌈cout/MR⌉][cin][MR]` blocks.
@@ -21,9 +23,12 @@ use super::conv2d::OutPtr;
 use super::conv2d_direct::{self, MR};
 use crate::plan::{Act, Conv2d};
 
+/// Positions of a transformed patch.
+const P: usize = 36;
 /// Tiles per GEMM column block (the direct kernel's 32 lanes).
 const NR: usize = 32;
-/// Floats of one chunk's transformed input (384 KiB: measured against 192 and 768 KiB, docs/PERFORMANCE.md).
+/// Floats of one chunk's transformed input, 384 KiB (192 KiB measured the same, 768 KiB up to
+/// 10 % slower: docs/PERFORMANCE.md).
 const V_FLOATS: usize = 96 * 1024;
 /// Most tiles per chunk.
 const MAX_TILES: usize = 512;
@@ -37,35 +42,42 @@ pub fn eligible(op: &Conv2d) -> bool {
 
 /// Tiles across and down the output.
 fn grid(op: &Conv2d) -> (usize, usize) {
-    (op.oh.div_ceil(2), op.ow.div_ceil(2))
+    (op.oh.div_ceil(4), op.ow.div_ceil(4))
 }
 
 /// Tiles per chunk: whole column blocks, `V` within [`V_FLOATS`].
 fn chunk_tiles(op: &Conv2d) -> usize {
-    (V_FLOATS / (16 * op.cin) / NR * NR).clamp(NR, MAX_TILES)
+    (V_FLOATS / (P * op.cin) / NR * NR).clamp(NR, MAX_TILES)
 }
 
 /// Floats of the packed weights of `op`.
 pub fn packed_len(op: &Conv2d) -> usize {
-    16 * super::skinny_gemm::blocked_len(op.cout, op.cin, MR)
+    P * super::skinny_gemm::blocked_len(op.cout, op.cin, MR)
 }
 
 /// `w [cout, cin, 3, 3]` → `U_ξ = (G g Gᵀ)_ξ` for the 16 positions ξ, each in the direct kernel's
 /// `[⌈cout/MR⌉][cin][MR]` layout.
 pub fn pack(op: &Conv2d, w: &[f32]) -> Vec<f32> {
-    const G: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
+    const G: [[f64; 3]; 6] = [
+        [0.25, 0.0, 0.0],
+        [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+        [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+        [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+        [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+        [0.0, 0.0, 1.0],
+    ];
     let (cout, cin) = (op.cout, op.cin);
-    let mut u = vec![vec![0f32; cout * cin]; 16];
+    let mut u = vec![vec![0f32; cout * cin]; P];
     for (pair, g) in w.chunks_exact(9).take(cout * cin).enumerate() {
-        for a in 0..4 {
-            for b in 0..4 {
+        for a in 0..6 {
+            for b in 0..6 {
                 let mut s = 0f64;
                 for i in 0..3 {
                     for j in 0..3 {
                         s += G[a][i] * g[3 * i + j] as f64 * G[b][j];
                     }
                 }
-                u[4 * a + b][pair] = s as f32;
+                u[6 * a + b][pair] = s as f32;
             }
         }
     }
@@ -73,15 +85,15 @@ pub fn pack(op: &Conv2d, w: &[f32]) -> Vec<f32> {
 }
 
 /// Floats between the ξ planes of `rows` rows of `n` tiles in the scratch: one cache line more
-/// than they hold. `V_FLOATS / 16` is a multiple of 4 KiB, so without the line the 16 planes'
-/// stores and loads for one tile would fall in the same L1 set.
+/// than they hold. A plane is often a multiple of 4 KiB, and without the line the 36 planes'
+/// stores and loads for one tile would then fall in the same L1 set.
 fn v_stride(rows: usize, n: usize) -> usize {
     rows * n + 16
 }
 
 /// Scratch floats one thread needs: a chunk's `V` and one channel block's `M`.
 fn per_thread(op: &Conv2d) -> usize {
-    16 * (v_stride(op.cin, chunk_tiles(op)) + v_stride(MR, chunk_tiles(op)))
+    P * (v_stride(op.cin, chunk_tiles(op)) + v_stride(MR, chunk_tiles(op)))
 }
 
 /// Scratch floats [`conv2d`] needs with `threads` workers.
@@ -117,7 +129,7 @@ pub fn conv2d(
     let nt = chunk_tiles(op);
     let out = OutPtr(y.as_mut_ptr());
     let work = |tid: usize, s: &mut [f32]| {
-        let (v, m) = s.split_at_mut(16 * v_stride(op.cin, nt));
+        let (v, m) = s.split_at_mut(P * v_stride(op.cin, nt));
         let end = ((tid + 1) * per).min(tiles);
         for t0 in (tid * per..end).step_by(nt) {
             let t1 = (t0 + nt).min(end);
@@ -176,53 +188,55 @@ unsafe fn chunk(
     let (_, tw) = grid(op);
     let n = t1 - t0;
     let (vs, ms) = (v_stride(cin, n), v_stride(MR, n));
-    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
     let vp = v.as_mut_ptr();
+    // Lane l of `stride4[b]` picks element b + 4·(l mod 8) of a two-register pair.
+    let stride4: [__m512i; 4] = std::array::from_fn(|b| {
+        let b = b as i32;
+        _mm512_setr_epi32(b, b + 4, b + 8, b + 12, b + 16, b + 20, b + 24, b + 28, b, b + 4, b + 8, b + 12, b + 16, b + 20, b + 24, b + 28)
+    });
 
-    // Input transform: V_ξ[ci][p] = (Bᵀ d B)_ξ of tile p's patch, rows 2i − 1 .. 2i + 2 and
-    // columns 2j − 1 .. 2j + 2, zero outside the input; 16 tiles of a row at a time.
+    // Input transform: V_ξ[ci][p] = (Bᵀ d B)_ξ of tile p's patch, rows 4i − 1 .. 4i + 4 and
+    // columns 4j − 1 .. 4j + 4, zero outside the input; 16 tiles of a row at a time.
     for ci in 0..cin {
         let xc = x.as_ptr().wrapping_add(ci * h * w);
         for (i, j0, j1, p0) in segments(tw, t0, t1) {
             for j in (j0..j1).step_by(16) {
                 let count = (j1 - j).min(16);
-                let mut e = [[_mm512_setzero_ps(); 4]; 4];
+                let mut e = [[_mm512_setzero_ps(); 6]; 6];
                 for (a, e) in e.iter_mut().enumerate() {
-                    let row = (2 * i + a) as isize - 1;
+                    let row = (4 * i + a) as isize - 1;
                     if row < 0 || row >= h as isize {
                         continue;
                     }
-                    let c0 = 2 * j as isize - 1;
+                    let c0 = 4 * j as isize - 1;
                     let rp = xc.wrapping_offset(row * w as isize + c0);
-                    // Columns c0 .. c0 + 32 and c0 + 2 .. c0 + 34, the lanes inside the row.
-                    let (ma, mb) = (lanes(-c0, w as isize - c0), lanes(-c0 - 2, w as isize - c0 - 2));
-                    // SAFETY: the masks enable only lanes inside row `row` of channel `ci`.
-                    let (a0, a1, b0, b1) = unsafe {
-                        (
-                            _mm512_maskz_loadu_ps(ma as u16, rp),
-                            _mm512_maskz_loadu_ps((ma >> 16) as u16, rp.wrapping_add(16)),
-                            _mm512_maskz_loadu_ps(mb as u16, rp.wrapping_add(2)),
-                            _mm512_maskz_loadu_ps((mb >> 16) as u16, rp.wrapping_add(18)),
+                    // Columns c0 .. c0 + 64 (d0..d3) and c0 + 4 .. c0 + 68 (d4, d5), the lanes
+                    // inside the row.
+                    let load = |at: isize| -> [__m512; 4] {
+                        std::array::from_fn(|k| {
+                            let s = at + 16 * k as isize;
+                            let m = lanes(-c0 - s, w as isize - c0 - s) as u16;
+                            // SAFETY: the mask enables only lanes inside row `row` of channel `ci`.
+                            unsafe { _mm512_maskz_loadu_ps(m, rp.wrapping_offset(s)) }
+                        })
+                    };
+                    let (wa, wb) = (load(0), load(4));
+                    let pick = |v: &[__m512; 4], b: usize| {
+                        _mm512_mask_blend_ps(
+                            0xFF00,
+                            _mm512_permutex2var_ps(v[0], stride4[b], v[1]),
+                            _mm512_permutex2var_ps(v[2], stride4[b], v[3]),
                         )
                     };
-                    let d0 = _mm512_permutex2var_ps(a0, even, a1);
-                    let d1 = _mm512_permutex2var_ps(a0, odd, a1);
-                    let d2 = _mm512_permutex2var_ps(b0, even, b1);
-                    let d3 = _mm512_permutex2var_ps(b0, odd, b1);
-                    *e = [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)];
+                    *e = bt6([pick(&wa, 0), pick(&wa, 1), pick(&wa, 2), pick(&wa, 3), pick(&wb, 0), pick(&wb, 1)]);
                 }
                 let keep = ((1u32 << count) - 1) as u16;
                 let p = p0 + (j - j0);
-                // The same down each column `c` of the patch: V_{4a + c} for a = 0..4.
-                let cols: [[__m512; 4]; 4] = std::array::from_fn(|c| {
-                    let (e0, e1, e2, e3) = (e[0][c], e[1][c], e[2][c], e[3][c]);
-                    [_mm512_sub_ps(e0, e2), _mm512_add_ps(e1, e2), _mm512_sub_ps(e2, e1), _mm512_sub_ps(e1, e3)]
-                });
+                let cols: [[__m512; 6]; 6] = std::array::from_fn(|c| bt6(std::array::from_fn(|a| e[a][c])));
                 for (c, col) in cols.iter().enumerate() {
                     for (a, &val) in col.iter().enumerate() {
-                        // SAFETY: position p + lane < n of row ξ·cin + ci of `v`.
-                        unsafe { _mm512_mask_storeu_ps(vp.add((4 * a + c) * vs + ci * n + p), keep, val) };
+                        // SAFETY: position p + lane < n of row ci of plane 6a + c of `v`.
+                        unsafe { _mm512_mask_storeu_ps(vp.add((6 * a + c) * vs + ci * n + p), keep, val) };
                     }
                 }
             }
@@ -235,9 +249,10 @@ unsafe fn chunk(
     let relu = op.act == Act::Relu;
     let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
     let hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    let (pair_lo, pair_hi) = (_mm512_setr_epi64(0, 8, 1, 9, 2, 10, 3, 11), _mm512_setr_epi64(4, 12, 5, 13, 6, 14, 7, 15));
     for (blk, co0) in (0..cout).step_by(MR).enumerate() {
         let rows = (cout - co0).min(MR);
-        for xi in 0..16 {
+        for xi in 0..P {
             let u = packed[xi * blocked + blk * cin * MR..].as_ptr();
             for q in (0..n).step_by(NR) {
                 // SAFETY: V_ξ is `cin` rows of `n` floats; M_ξ is `MR` rows of `n`; the tail mask
@@ -247,54 +262,91 @@ unsafe fn chunk(
                 }
             }
         }
-        // Output transform: Y = Aᵀ M A per tile, plus bias and residual, into rows 2i and 2i + 1.
+        // Output transform: Y = Aᵀ M A per tile, plus bias and residual, into rows 4i .. 4i + 4.
         for r in 0..rows {
             let co = co0 + r;
             let bias = _mm512_set1_ps(b[co]);
             for (i, j0, j1, p0) in segments(tw, t0, t1) {
                 for j in (j0..j1).step_by(16) {
                     let p = p0 + (j - j0);
-                    let keep = ((1u32 << (j1 - j).min(16)) - 1) as u16;
-                    // SAFETY: positions p + lane < n of rows ξ·MR + r of `m`.
-                    let mv: [__m512; 16] = std::array::from_fn(|xi| unsafe { _mm512_maskz_loadu_ps(keep, mp.add(xi * ms + r * n + p)) });
-                    let t = |a: usize, bcol: usize| mv[4 * a + bcol];
-                    let row0: [__m512; 4] = std::array::from_fn(|c| _mm512_add_ps(_mm512_add_ps(t(0, c), t(1, c)), t(2, c)));
-                    let row1: [__m512; 4] = std::array::from_fn(|c| _mm512_sub_ps(_mm512_sub_ps(t(1, c), t(2, c)), t(3, c)));
-                    for (dy, tr) in [row0, row1].iter().enumerate() {
-                        let oy = 2 * i + dy;
+                    let count = (j1 - j).min(16);
+                    let keep = ((1u32 << count) - 1) as u16;
+                    // SAFETY: positions p + lane < n of row r of each plane of `m`.
+                    let mv: [__m512; P] = std::array::from_fn(|xi| unsafe { _mm512_maskz_loadu_ps(keep, mp.add(xi * ms + r * n + p)) });
+                    // Down the columns of M, then along the rows: t[c] = Aᵀ M[·][c], y[dy] = Aᵀ t[·][dy].
+                    let t: [[__m512; 4]; 6] = std::array::from_fn(|c| at6(std::array::from_fn(|k| mv[6 * k + c])));
+                    let rows: [[__m512; 4]; 4] = std::array::from_fn(|dy| at6(std::array::from_fn(|c| t[c][dy])));
+                    for (dy, yr) in rows.iter().enumerate() {
+                        let oy = 4 * i + dy;
                         if oy >= op.oh {
                             continue;
                         }
-                        let y0 = _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(tr[0], tr[1]), tr[2]), bias);
-                        let y1 = _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(tr[1], tr[2]), tr[3]), bias);
-                        // Columns 2j, 2j + 1, …: the two outputs of each tile side by side.
-                        let (mut z0, mut z1) = (_mm512_permutex2var_ps(y0, lo, y1), _mm512_permutex2var_ps(y0, hi, y1));
-                        let at = co * plane + oy * op.ow + 2 * j;
-                        let cols = lanes(0, (2 * (j1 - j).min(16)).min(op.ow - 2 * j) as isize);
-                        let (k0, k1) = (cols as u16, (cols >> 16) as u16);
+                        let yr = yr.map(|v| _mm512_add_ps(v, bias));
+                        // Columns 4j, 4j + 1, …: each tile's four outputs side by side.
+                        let (a01, b01) = (_mm512_permutex2var_ps(yr[0], lo, yr[1]), _mm512_permutex2var_ps(yr[0], hi, yr[1]));
+                        let (a23, b23) = (_mm512_permutex2var_ps(yr[2], lo, yr[3]), _mm512_permutex2var_ps(yr[2], hi, yr[3]));
+                        let pairs = |u: __m512, v: __m512, idx: __m512i| {
+                            _mm512_castpd_ps(_mm512_permutex2var_pd(_mm512_castps_pd(u), idx, _mm512_castps_pd(v)))
+                        };
+                        let mut z =
+                            [pairs(a01, a23, pair_lo), pairs(a01, a23, pair_hi), pairs(b01, b23, pair_lo), pairs(b01, b23, pair_hi)];
+                        let at = co * plane + oy * op.ow + 4 * j;
+                        let cols = (4 * count).min(op.ow - 4 * j);
+                        let km: [u16; 4] = std::array::from_fn(|k| lanes(0, cols as isize - 16 * k as isize) as u16);
                         if let Some(res) = residual {
                             let rp = res.as_ptr().wrapping_add(at);
-                            // SAFETY: the masks keep the lanes inside row oy of channel co.
-                            unsafe {
-                                z0 = _mm512_add_ps(z0, _mm512_maskz_loadu_ps(k0, rp));
-                                z1 = _mm512_add_ps(z1, _mm512_maskz_loadu_ps(k1, rp.wrapping_add(16)));
+                            for (k, z) in z.iter_mut().enumerate() {
+                                // SAFETY: the masks keep the lanes inside row oy of channel co.
+                                *z = _mm512_add_ps(*z, unsafe { _mm512_maskz_loadu_ps(km[k], rp.wrapping_add(16 * k)) });
                             }
                         }
-                        if relu {
-                            z0 = _mm512_max_ps(z0, _mm512_setzero_ps());
-                            z1 = _mm512_max_ps(z1, _mm512_setzero_ps());
-                        }
                         let yp = out.0.wrapping_add(at);
-                        // SAFETY: as above; these tiles' outputs belong to this thread.
-                        unsafe {
-                            _mm512_mask_storeu_ps(yp, k0, z0);
-                            _mm512_mask_storeu_ps(yp.wrapping_add(16), k1, z1);
+                        for (k, mut z) in z.into_iter().enumerate() {
+                            if relu {
+                                z = _mm512_max_ps(z, _mm512_setzero_ps());
+                            }
+                            // SAFETY: as above; these tiles' outputs belong to this thread.
+                            unsafe { _mm512_mask_storeu_ps(yp.wrapping_add(16 * k), km[k], z) };
                         }
                     }
                 }
             }
         }
     }
+}
+
+/// `Bᵀ d` for one column (or row) of a 6 × 6 patch.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn bt6(d: [std::arch::x86_64::__m512; 6]) -> [std::arch::x86_64::__m512; 6] {
+    use std::arch::x86_64::*;
+    let (four, five, two) = (_mm512_set1_ps(4.0), _mm512_set1_ps(5.0), _mm512_set1_ps(2.0));
+    let (s12, d12) = (_mm512_add_ps(d[1], d[2]), _mm512_sub_ps(d[1], d[2]));
+    let (s34, d31, d42) = (_mm512_add_ps(d[3], d[4]), _mm512_sub_ps(d[3], d[1]), _mm512_sub_ps(d[4], d[2]));
+    [
+        _mm512_fmadd_ps(four, d[0], _mm512_fnmadd_ps(five, d[2], d[4])),
+        _mm512_fnmadd_ps(four, s12, s34),
+        _mm512_fmadd_ps(four, d12, _mm512_sub_ps(d[4], d[3])),
+        _mm512_fmadd_ps(two, d31, d42),
+        _mm512_fnmadd_ps(two, d31, d42),
+        _mm512_fmadd_ps(four, d[1], _mm512_fnmadd_ps(five, d[3], d[5])),
+    ]
+}
+
+/// `Aᵀ m` for one column (or row) of a 6 × 6 product.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn at6(m: [std::arch::x86_64::__m512; 6]) -> [std::arch::x86_64::__m512; 4] {
+    use std::arch::x86_64::*;
+    let (s12, d12, s34, d34) = (_mm512_add_ps(m[1], m[2]), _mm512_sub_ps(m[1], m[2]), _mm512_add_ps(m[3], m[4]), _mm512_sub_ps(m[3], m[4]));
+    [
+        _mm512_add_ps(_mm512_add_ps(m[0], s12), s34),
+        _mm512_fmadd_ps(_mm512_set1_ps(2.0), d34, d12),
+        _mm512_fmadd_ps(_mm512_set1_ps(4.0), s34, s12),
+        _mm512_add_ps(_mm512_fmadd_ps(_mm512_set1_ps(8.0), d34, d12), m[5]),
+    ]
 }
 
 #[cfg(not(target_arch = "x86_64"))]
@@ -312,6 +364,14 @@ unsafe fn chunk(
     _: &mut [f32],
 ) {
     unreachable!("winograd conv2d is x86-64 only")
+}
+
+/// The largest |error| the tests allow against the f64 direct sum, for unit-variance inputs and
+/// weights: sums of 9·cin terms of size ≈ 1, so |y| ≈ 3√cin, and F(4×4, 3×3)'s rounding measured
+/// up to 2.2e-5 of that over the cases below (about 3× margin).
+#[cfg(test)]
+pub(crate) fn tolerance(cin: usize) -> f32 {
+    6e-5 * (9.0 * cin as f32).sqrt()
 }
 
 #[cfg(test)]
@@ -335,9 +395,7 @@ mod tests {
             let mut s = vec![f32::NAN; scratch_len(&op, threads)];
             conv2d(&op, &x, &packed, &b, r.as_deref(), &mut y, &mut s, threads);
             let max_err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-            // Unit-variance inputs and weights: sums of 9·cin terms of size ≈ 1, so |y| ≈ 3√cin;
-            // f32 rounding of the transforms and the 16-term sums stays below 1e-5 of that.
-            let tol = 3e-6 * (9.0 * cin as f32).sqrt() * 4.0;
+            let tol = tolerance(cin);
             assert!(max_err < tol, "{cin}->{cout} {h}x{w} {act:?} res {with_res} threads {threads}: max err {max_err} (tolerance {tol})");
         }
     }
