@@ -6,8 +6,8 @@
 //! for 16 outputs instead of 144, so the reduction over input channels becomes 36 independent
 //! GEMMs, `M_ξ [cout, tiles] = U_ξ [cout, cin] · V_ξ [cin, tiles]` for the 36 positions ξ of the
 //! transformed patch, with 4× fewer multiply-adds than the direct convolution. The result differs
-//! from the direct sum by rounding: a few 1e-6 of the outputs' scale, about ten times F(2×2, 3×3)'s
-//! (measured in the test below; F(2×2, 3×3) was this module's first version, 25–30 % slower).
+//! from the direct sum by rounding: up to ≈ 2e-5 of the outputs' typical magnitude in the test
+//! below, about ten times F(2×2, 3×3)'s (this module's first version, 20–30 % slower).
 //!
 //! Each thread takes a contiguous range of tiles (rows of tiles, flattened) in chunks small
 //! enough that a chunk's transformed input `V [36][cin][n]` stays in L2: it transforms the
@@ -55,7 +55,7 @@ pub fn packed_len(op: &Conv2d) -> usize {
     P * super::skinny_gemm::blocked_len(op.cout, op.cin, MR)
 }
 
-/// `w [cout, cin, 3, 3]` → `U_ξ = (G g Gᵀ)_ξ` for the 16 positions ξ, each in the direct kernel's
+/// `w [cout, cin, 3, 3]` → `U_ξ = (G g Gᵀ)_ξ` for the 36 positions ξ, each in the direct kernel's
 /// `[⌈cout/MR⌉][cin][MR]` layout.
 pub fn pack(op: &Conv2d, w: &[f32]) -> Vec<f32> {
     const G: [[f64; 3]; 6] = [
@@ -162,7 +162,7 @@ fn lanes(lo: isize, hi: isize) -> u32 {
     upto(hi) & !upto(lo)
 }
 
-/// Tiles `t0..t1`: input transform into `v`, then per block of output channels the 16 GEMMs into
+/// Tiles `t0..t1`: input transform into `v`, then per block of output channels the 36 GEMMs into
 /// `m` and the output transform into `out`.
 ///
 /// # Safety
@@ -406,8 +406,9 @@ mod tests {
             eprintln!("no AVX-512F: the Winograd path is not tested on this CPU");
             return;
         }
-        // Odd sizes (a tile half off the grid), rows of tiles that straddle the 16-tile vectors
-        // and the chunks, every channel-block height, residual and ReLU.
+        // Sizes that are not multiples of 4 (tiles partly off the grid), rows of tiles that
+        // straddle the 16-tile vectors and the chunks, several chunks per thread, channel blocks
+        // of 12, 8, 5, 4 and 1 rows, residual and ReLU.
         case(16, 16, 7, 9, Act::None, false);
         case(17, 25, 13, 35, Act::Relu, true);
         case(24, 20, 30, 41, Act::Relu, false);
