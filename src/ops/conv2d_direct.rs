@@ -426,6 +426,28 @@ struct Kernel<'a> {
     tail: u32,
 }
 
+/// One reduction step of a register block: `acc[r] += w[r] · (v0, v1)` for its `R` rows.
+///
+/// # Safety
+/// `w` must point at `R` readable floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn fma_step<const R: usize>(
+    acc: &mut [[std::arch::x86_64::__m512; 2]; R],
+    w: *const f32,
+    v0: std::arch::x86_64::__m512,
+    v1: std::arch::x86_64::__m512,
+) {
+    use std::arch::x86_64::*;
+    for (r, a) in acc.iter_mut().enumerate() {
+        // SAFETY: `r < R` (the caller's contract).
+        let wv = _mm512_set1_ps(unsafe { *w.add(r) });
+        a[0] = _mm512_fmadd_ps(wv, v0, a[0]);
+        a[1] = _mm512_fmadd_ps(wv, v1, a[1]);
+    }
+}
+
 /// One GEMM column block of the Winograd path ([`super::conv2d_winograd`]): for rows `r < rows`
 /// and lanes `l < min(n, 32)`, `out[r·out_plane + q + l] = Σ_ci w[ci·MR + r] · x[ci·x_plane + q + l]`.
 ///
@@ -520,12 +542,8 @@ impl Kernel<'_> {
             let src = self.x.wrapping_add(ci * self.g.x_plane + self.q);
             // SAFETY: all 32 lanes are pixels of the input (the caller's condition).
             let (v0, v1) = unsafe { (_mm512_loadu_ps(src), _mm512_loadu_ps(src.wrapping_add(16))) };
-            for (r, a) in acc.iter_mut().enumerate() {
-                // SAFETY: `wp` walks the block's `cin·MR` packed weights.
-                let wv = _mm512_set1_ps(unsafe { *wp.add(r) });
-                a[0] = _mm512_fmadd_ps(wv, v0, a[0]);
-                a[1] = _mm512_fmadd_ps(wv, v1, a[1]);
-            }
+            // SAFETY: `wp` walks the block's `cin·MR` packed weights.
+            unsafe { fma_step(&mut acc, wp, v0, v1) };
             wp = wp.wrapping_add(MR);
         }
         // SAFETY: forwarded from the caller.
@@ -548,12 +566,8 @@ impl Kernel<'_> {
                     // SAFETY: the masks enable only lanes that read inside `x` (the caller's contract).
                     let (v0, v1) =
                         unsafe { (_mm512_maskz_loadu_ps(m as u16, src), _mm512_maskz_loadu_ps((m >> 16) as u16, src.wrapping_add(16))) };
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        // SAFETY: `wp` walks the block's `cin·taps·MR` packed weights.
-                        let wv = _mm512_set1_ps(unsafe { *wp.add(r) });
-                        a[0] = _mm512_fmadd_ps(wv, v0, a[0]);
-                        a[1] = _mm512_fmadd_ps(wv, v1, a[1]);
-                    }
+                    // SAFETY: `wp` walks the block's `cin·taps·MR` packed weights.
+                    unsafe { fma_step(&mut acc, wp, v0, v1) };
                 }
                 wp = wp.wrapping_add(MR);
             }
