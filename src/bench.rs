@@ -13,6 +13,7 @@ use crate::config::ModelConfig;
 use crate::cpu::CpuOptions;
 use crate::error::Result;
 use crate::noise::Noise;
+use crate::ops::conv2d::ConvAlgorithm;
 use crate::ops::skinny_gemm::Precision;
 use crate::plan::Plan;
 use crate::predictor::{BackendChoice, PredictOptions, Predictor};
@@ -25,6 +26,9 @@ pub struct BenchOptions {
     /// How the CPU backend stores the denoiser's weights: each is its own row; the other
     /// backends run f32 only.
     pub denoiser_weights: Vec<Precision>,
+    /// How the CPU backend runs the encoder's 3×3 stride-1 convolutions, for all its rows
+    /// (a non-default choice needs every backend to be the CPU).
+    pub encoder_convs: ConvAlgorithm,
     pub presets: Vec<String>,
     pub samples: Vec<usize>,
     pub steps: Vec<usize>,
@@ -207,6 +211,14 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     if let Some(b) = opts.backends.iter().find(|&&b| precisions(opts, b).is_empty()) {
         return Err(crate::error::Error::arg("denoiser-weights", format!("{b:?} runs f32 denoiser weights only (f16 is a cpu option)")));
     }
+    if opts.encoder_convs != ConvAlgorithm::default() {
+        if let Some(b) = opts.backends.iter().find(|&&b| b != BackendChoice::Cpu) {
+            return Err(crate::error::Error::arg(
+                "encoder-convs",
+                format!("{b:?} runs its own convolutions ({} is a cpu option)", opts.encoder_convs),
+            ));
+        }
+    }
     let engines: usize = opts.backends.iter().map(|&b| precisions(opts, b).len()).sum();
     let total = engines * opts.presets.len() * opts.samples.len() * opts.steps.len();
     let bar = crate::dataset::progress_bar(opts.progress, total as u64, "bench");
@@ -217,7 +229,16 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
             let cfg = ModelConfig::preset(preset)?;
             let source = WeightSource::init(0);
             let mut predictors = (precisions(opts, backend).into_iter())
-                .map(|w| Predictor::from_source_with(cfg.clone(), &source, false, backend, max_k, CpuOptions { denoiser_weights: w }))
+                .map(|w| {
+                    Predictor::from_source_with(
+                        cfg.clone(),
+                        &source,
+                        false,
+                        backend,
+                        max_k,
+                        CpuOptions { denoiser_weights: w, encoder_convs: opts.encoder_convs },
+                    )
+                })
                 .collect::<Result<Vec<_>>>()?;
             // The peer reads the very same weights from a file.
             let weights_file = std::env::temp_dir().join(format!("topodiffuser-bench-{preset}-{}.safetensors", std::process::id()));

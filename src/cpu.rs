@@ -23,8 +23,9 @@ use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
 use crate::ops::conv1d::{self, Seq, SeqLayout};
+use crate::ops::conv2d::{self, ConvAlgorithm};
 use crate::ops::skinny_gemm::{Kernel, Packed, PackedBuf, Precision};
-use crate::ops::{conv2d, conv_transpose, linear, trajectory};
+use crate::ops::{conv_transpose, linear, trajectory};
 use crate::plan::{Conv1d, ConvTranspose1d, Extent, Op, Plan};
 
 /// What an op needs besides buffers: which rows it runs on and the step's data.
@@ -114,10 +115,12 @@ impl<'a> Bufs<'a> {
 /// Read-only state every part shares.
 struct Shared<'a> {
     plan: &'a Plan,
-    /// Per parameter: the weights packed for the CPU kernels (the encoder's Conv2d for the
-    /// direct AVX-512 kernel when the CPU runs it, f32; the denoiser's Conv1d and ConvTranspose1d
-    /// for the skinny GEMM, always, in [`CpuOptions::denoiser_weights`]).
+    /// Per parameter: the denoiser's Conv1d and ConvTranspose1d weights packed for the skinny
+    /// GEMM, in [`CpuOptions::denoiser_weights`].
     packed: &'a [Option<PackedBuf>],
+    /// Per parameter: the encoder's Conv2d weights packed for their AVX-512 kernel, where the
+    /// CPU has one ([`conv2d::pack`]).
+    packed_2d: &'a [Option<conv2d::Packed>],
     /// Per buffer, how the CPU lays it out ([`step_layouts`]).
     layouts: &'a [SeqLayout],
 }
@@ -130,6 +133,10 @@ pub struct CpuOptions {
     /// products and sums stay f32), which halves the bytes a denoising step streams, at a
     /// deviation from f32 that `tests/cpu_f16_weights.rs` bounds. The encoder stays f32.
     pub denoiser_weights: Precision,
+    /// How the encoder's 3×3 stride-1 convolutions run (with AVX-512): Winograd F(4×4, 3×3) (the
+    /// default: a quarter of the multiply-adds, the sum changed by rounding) or the direct kernel
+    /// (closer to the exact sum; a slower encoder, docs/PERFORMANCE.md).
+    pub encoder_convs: ConvAlgorithm,
 }
 
 pub struct CpuBackend {
@@ -143,6 +150,8 @@ pub struct CpuBackend {
     /// ε̂ of the first step, `[max_rows, 2, T]`.
     first_eps: Vec<f32>,
     packed: Vec<Option<PackedBuf>>,
+    /// Per parameter: the encoder's Conv2d weights packed for their AVX-512 kernel.
+    packed_2d: Vec<Option<conv2d::Packed>>,
     options: CpuOptions,
     layouts: Vec<SeqLayout>,
     /// Per buffer, floats per denoiser row (per-row buffers; in their CPU layout) or in all (fixed).
@@ -238,10 +247,7 @@ fn run(sh: &Shared, op: &Op, bufs: &mut Bufs, scratch: &mut [f32], ctx: &Ctx, th
     match op {
         Op::Conv2d(c) => {
             let res = c.residual.map(|r| bufs.get(r));
-            let packed = sh.packed[c.weight].as_ref().map(|w| match w {
-                PackedBuf::F32(w) => w.as_slice(),
-                PackedBuf::F16(_) => unreachable!("the encoder's weights are packed as f32"),
-            });
+            let packed = sh.packed_2d[c.weight].as_ref();
             conv2d::conv2d(c, bufs.get(c.input), p(c.weight), packed, p(c.bias), res, y, scratch, threads);
         }
         Op::ConvTranspose2d(c) => {
@@ -504,12 +510,13 @@ impl CpuBackend {
         // The second scratch serves half the rows of a row split, or all of a team's.
         let second_rows = max_rows.div_ceil(2).max(max_rows.min(team_max_rows(options.denoiser_weights)));
         let step_len = plan.step.iter().map(|op| scratch_len(op, second_rows, 1)).max().unwrap_or(0);
-        let mut packed = vec![None; plan.params.len()];
+        let mut packed_2d = vec![None; plan.params.len()];
         for op in &plan.encoder {
             if let Op::Conv2d(c) = op {
-                packed[c.weight] = conv2d::pack(c, &plan.params[c.weight].data).map(PackedBuf::F32);
+                packed_2d[c.weight] = conv2d::pack(c, &plan.params[c.weight].data, options.encoder_convs);
             }
         }
+        let mut packed = vec![None; plan.params.len()];
         for op in &plan.step {
             let w = match op {
                 Op::Conv1d(c) => (c.weight, conv1d::pack(c, &plan.params[c.weight].data)),
@@ -520,7 +527,7 @@ impl CpuBackend {
         }
         let first_eps = vec![0f32; max_rows * 2 * plan.waypoints];
         let scratch = [vec![0f32; len], vec![0f32; step_len]];
-        CpuBackend { bufs, arena, placement, scratch, first_eps, packed, options, layouts, row_lens, max_rows, threads }
+        CpuBackend { bufs, arena, placement, scratch, first_eps, packed, packed_2d, options, layouts, row_lens, max_rows, threads }
     }
 }
 
@@ -537,10 +544,14 @@ fn whole<'a>(plan: &Plan, bufs: &'a mut [Vec<f32>], placement: &Placement, arena
 
 impl Backend for CpuBackend {
     fn name(&self) -> String {
-        match self.options.denoiser_weights {
-            Precision::F32 => format!("cpu ({} threads)", self.threads),
-            Precision::F16 => format!("cpu ({} threads, f16 denoiser weights)", self.threads),
+        let mut name = format!("cpu ({} threads", self.threads);
+        if self.options.denoiser_weights == Precision::F16 {
+            name += ", f16 denoiser weights";
         }
+        if self.options.encoder_convs == ConvAlgorithm::Direct {
+            name += ", direct encoder convs";
+        }
+        name + ")"
     }
 
     fn max_rows(&self) -> usize {
@@ -553,7 +564,7 @@ impl Backend for CpuBackend {
             return Err(Error::arg("samples", format!("this predictor was built for at most {} samples, got {rows}", self.max_rows)));
         }
         let start = Instant::now();
-        let sh = Shared { plan, packed: &self.packed, layouts: &self.layouts };
+        let sh = Shared { plan, packed: &self.packed, packed_2d: &self.packed_2d, layouts: &self.layouts };
         let ctx = Ctx { rows, row0: 0, samples_per_scene: req.samples, step: None, noise: req.noise };
         self.bufs[plan.bev][..bev.len()].copy_from_slice(bev);
         {

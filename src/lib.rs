@@ -33,5 +33,6 @@ pub use config::ModelConfig;
 pub use cpu::CpuOptions;
 pub use error::{Error, Result};
 pub use noise::Noise;
+pub use ops::conv2d::ConvAlgorithm;
 pub use ops::skinny_gemm::Precision;
 pub use predictor::{BackendChoice, PredictOptions, Prediction, Predictor};

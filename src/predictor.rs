@@ -132,11 +132,26 @@ impl Predictor {
         max_samples: usize,
         cpu: CpuOptions,
     ) -> Result<Self> {
-        if cpu != CpuOptions::default() && backend != BackendChoice::Cpu {
-            return Err(Error::arg(
-                "denoiser-weights",
-                format!("{} denoiser weights are an option of the CPU backend; choose backend cpu (got {backend:?})", cpu.denoiser_weights),
-            ));
+        if backend != BackendChoice::Cpu {
+            let default = CpuOptions::default();
+            if cpu.denoiser_weights != default.denoiser_weights {
+                return Err(Error::arg(
+                    "denoiser-weights",
+                    format!(
+                        "{} denoiser weights are an option of the CPU backend; choose backend cpu (got {backend:?})",
+                        cpu.denoiser_weights
+                    ),
+                ));
+            }
+            if cpu.encoder_convs != default.encoder_convs {
+                return Err(Error::arg(
+                    "encoder-convs",
+                    format!(
+                        "{} encoder convolutions are an option of the CPU backend; choose backend cpu (got {backend:?})",
+                        cpu.encoder_convs
+                    ),
+                ));
+            }
         }
         if max_samples == 0 {
             return Err(Error::arg("samples", "K must be at least 1"));

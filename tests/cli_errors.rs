@@ -211,9 +211,14 @@ fn gpu_backend_name_is_validated() {
 }
 
 #[test]
-fn an_unknown_or_misplaced_denoiser_weight_precision_is_refused() {
+fn an_unknown_or_misplaced_cpu_option_is_refused() {
     fails_naming(predict(&good(), weights(), &["--backend", "cpu", "--denoiser-weights", "f8"]), &["denoiser-weights", "f8", "f16"]);
     fails_naming(predict(&good(), weights(), &["--backend", "gpu", "--denoiser-weights", "f16"]), &["denoiser-weights", "cpu"]);
+    fails_naming(
+        predict(&good(), weights(), &["--backend", "cpu", "--encoder-convs", "fft"]),
+        &["encoder-convs", "fft", "winograd", "direct"],
+    );
+    fails_naming(predict(&good(), weights(), &["--backend", "gpu", "--encoder-convs", "direct"]), &["encoder-convs", "cpu"]);
     let bench = |args: &[&str]| {
         let out = Command::new(BIN).arg("bench").args(args).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr).to_string();
@@ -222,4 +227,5 @@ fn an_unknown_or_misplaced_denoiser_weight_precision_is_refused() {
     };
     fails_naming(bench(&["--backends", "gpu", "--denoiser-weights", "f16"]), &["denoiser-weights", "f16", "cpu"]);
     fails_naming(bench(&["--denoiser-weights", "f32,bf16"]), &["denoiser-weights", "bf16"]);
+    fails_naming(bench(&["--backends", "cpu,gpu", "--encoder-convs", "direct"]), &["encoder-convs", "Gpu", "cpu"]);
 }

@@ -13,7 +13,7 @@ fn predict(pool: &rayon::ThreadPool, k: usize, weights: Precision) -> Prediction
         // The compact preset has the paper's U-Net (64/128/256 channels), so the team splits
         // its 128- and 256-channel convs; random weights exercise every path the same way.
         let cfg = ModelConfig::preset("compact").unwrap();
-        let cpu = CpuOptions { denoiser_weights: weights };
+        let cpu = CpuOptions { denoiser_weights: weights, ..Default::default() };
         let mut p = Predictor::from_source_with(cfg.clone(), &WeightSource::init(3), false, BackendChoice::Cpu, k, cpu).unwrap();
         let bev = topodiffuser::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
         p.predict(&bev, &PredictOptions { samples: k, steps: 4, noise: Noise::Seeded(7) }).unwrap()

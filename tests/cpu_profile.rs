@@ -8,16 +8,17 @@
 //! a real prediction: the denoiser's ≈ 9 MB of weights stream through once per step there, and
 //! each encoder op reads an input the previous op left in L3 or memory (≈ 1.3–1.5× the warm time
 //! for the paper encoder; docs/PERFORMANCE.md). `TOP=N` prints N ops per table (default 15);
-//! `WEIGHTS=f16` stores the denoiser's weights as the executor's `CpuOptions` would.
+//! `WEIGHTS=f16` stores the denoiser's weights as the executor's `CpuOptions` would, and
+//! `ENCODER=direct` runs the encoder's 3×3 stride-1 convs on the direct kernel instead of Winograd.
 
 use std::time::Instant;
 
 use topodiffuser::ops::conv1d::{Seq, SeqLayout};
 use topodiffuser::ops::skinny_gemm::{Kernel, PackedBuf, Precision};
-use topodiffuser::ops::{conv1d, conv2d, conv2d_direct, conv2d_winograd, conv_transpose, linear};
+use topodiffuser::ops::{conv1d, conv2d, conv_transpose, linear};
 use topodiffuser::plan::{Op, Plan};
 use topodiffuser::weights::WeightSource;
-use topodiffuser::{model, ModelConfig};
+use topodiffuser::{model, ConvAlgorithm, ModelConfig};
 
 fn best_of(reps: usize, mut f: impl FnMut()) -> f64 {
     (0..reps)
@@ -31,10 +32,7 @@ fn best_of(reps: usize, mut f: impl FnMut()) -> f64 {
 
 fn describe(op: &Op) -> String {
     match op {
-        Op::Conv2d(c) => {
-            let path = if conv2d_direct::available() && conv2d_winograd::eligible(c) { " (Winograd)" } else { "" };
-            format!("conv2d {}→{} k{} s{} @{}×{}{path}", c.cin, c.cout, c.k, c.stride, c.oh, c.ow)
-        }
+        Op::Conv2d(c) => format!("conv2d {}→{} k{} s{} @{}×{}", c.cin, c.cout, c.k, c.stride, c.oh, c.ow),
         Op::ConvTranspose2d(c) => format!("conv_transpose2d {}→{} @{}×{}", c.cin, c.cout, c.oh, c.ow),
         Op::Linear(l) => format!("linear {}×{}→{}", l.rows, l.inp, l.out),
         Op::Conv1d(c) => format!("conv1d {}+{}→{} k{} t{}", c.cin_a, c.cin_b, c.cout, c.k, c.t_out),
@@ -66,15 +64,16 @@ fn per_op_cpu_times() {
     let mut y = vec![0f32; 8 << 20];
     let mut scratch = vec![0f32; 16 << 20];
 
+    let algorithm: ConvAlgorithm = std::env::var("ENCODER").map_or(ConvAlgorithm::Winograd, |a| a.parse().expect("ENCODER: winograd or direct"));
     let mut enc = Vec::new();
     for op in &plan.encoder {
         let packed = match op {
-            Op::Conv2d(c) => conv2d::pack(c, p(c.weight)),
+            Op::Conv2d(c) => conv2d::pack(c, p(c.weight), algorithm),
             _ => None,
         };
         let t = best_of(5, || match op {
             Op::Conv2d(c) => {
-                conv2d::conv2d(c, &x, p(c.weight), packed.as_deref(), p(c.bias), c.residual.map(|_| x.as_slice()), &mut y, &mut scratch, threads)
+                conv2d::conv2d(c, &x, p(c.weight), packed.as_ref(), p(c.bias), c.residual.map(|_| x.as_slice()), &mut y, &mut scratch, threads)
             }
             Op::ConvTranspose2d(c) => {
                 conv_transpose::conv_transpose2d(c, &x, p(c.weight), p(c.bias), c.add.map(|_| x.as_slice()), &mut y, &mut scratch, threads)
@@ -82,7 +81,8 @@ fn per_op_cpu_times() {
             Op::Linear(l) => linear::linear(l, &x, p(l.weight), p(l.bias), &mut y, &mut scratch, threads),
             _ => {}
         });
-        enc.push((t, op.macs(rows), describe(op)));
+        let winograd = packed.as_ref().is_some_and(|p| p.algorithm == ConvAlgorithm::Winograd);
+        enc.push((t, op.macs(rows), describe(op) + if winograd { " (Winograd)" } else { "" }));
     }
     report(&format!("encoder ({preset}, {threads} threads)"), rows, enc);
 

@@ -1,22 +1,26 @@
 //! The CPU path against the PyTorch goldens (train/export_goldens.py): road map, c, first ε̂,
-//! final sample and trajectories, with caller-supplied noise and with the same seeded noise.
+//! final sample and trajectories, with caller-supplied noise and with the same seeded noise, for
+//! both ways of running the encoder's 3×3 convolutions (Winograd, the default, and direct).
 //! Tolerances: tests/common (1e-4 relative on activations, 1e-4 m on trajectories).
 
 mod common;
 
 use common::Golden;
 use topodiffuser::model::sampler::Schedule;
-use topodiffuser::{rng, BackendChoice, Noise};
+use topodiffuser::{rng, BackendChoice, ConvAlgorithm, CpuOptions, Noise};
 
 fn run(name: &str) {
     let g = Golden::load(name);
-    let mut p = g.predictor(BackendChoice::Cpu);
     let bev = g.bev();
-    let supplied = p.predict(&bev, &g.options(g.supplied_noise())).unwrap();
-    g.check(&supplied, "supplied noise");
-    // The fixture's noise was drawn with the documented Philox stream, so the seeded path agrees.
-    let seeded = p.predict(&bev, &g.options(Noise::Seeded(g.noise_seed))).unwrap();
-    g.check(&seeded, "seeded noise");
+    for encoder_convs in [ConvAlgorithm::Winograd, ConvAlgorithm::Direct] {
+        let mut p = g.predictor_with(BackendChoice::Cpu, CpuOptions { encoder_convs, ..Default::default() });
+        assert_eq!(p.backend_name().contains("direct encoder convs"), encoder_convs == ConvAlgorithm::Direct, "{}", p.backend_name());
+        let supplied = p.predict(&bev, &g.options(g.supplied_noise())).unwrap();
+        g.check(&supplied, &format!("{encoder_convs} encoder convs, supplied noise"));
+        // The fixture's noise was drawn with the documented Philox stream, so the seeded path agrees.
+        let seeded = p.predict(&bev, &g.options(Noise::Seeded(g.noise_seed))).unwrap();
+        g.check(&seeded, &format!("{encoder_convs} encoder convs, seeded noise"));
+    }
 }
 
 #[test]

@@ -9,7 +9,7 @@ use serde_json::json;
 
 use topodiffuser::weights::{self, WeightSource};
 use topodiffuser::{
-    metrics, model, scene, viz, BackendChoice, CpuOptions, Error, ModelConfig, Noise, Precision, PredictOptions, Predictor, Result,
+    metrics, model, scene, viz, BackendChoice, ConvAlgorithm, CpuOptions, Error, ModelConfig, Noise, Precision, PredictOptions, Predictor, Result,
 };
 
 /// TopoDiffuser: multi-modal trajectory prediction from LiDAR, history and a topometric route.
@@ -78,6 +78,10 @@ struct BenchArgs {
     /// backends run f32 only.
     #[arg(long, default_value = "f32")]
     denoiser_weights: String,
+    /// How the CPU backend runs the encoder's 3×3 convolutions in every row: winograd or direct
+    /// (direct needs --backends cpu).
+    #[arg(long, default_value = "winograd")]
+    encoder_convs: String,
     /// Comma-separated presets.
     #[arg(long, default_value = "compact,paper")]
     presets: String,
@@ -177,11 +181,16 @@ struct SamplingArgs {
     /// docs/PERFORMANCE.md); f16 needs --backend cpu.
     #[arg(long, default_value = "f32")]
     denoiser_weights: String,
+    /// How the CPU backend runs the encoder's 3×3 convolutions: winograd (F(4×4, 3×3), a
+    /// quarter of the multiply-adds) or direct (closer to the exact sum, slower); direct needs
+    /// --backend cpu.
+    #[arg(long, default_value = "winograd")]
+    encoder_convs: String,
 }
 
 impl SamplingArgs {
     fn cpu_options(&self) -> Result<CpuOptions> {
-        Ok(CpuOptions { denoiser_weights: parse_precision(&self.denoiser_weights)? })
+        Ok(CpuOptions { denoiser_weights: parse_precision(&self.denoiser_weights)?, encoder_convs: parse_algorithm(&self.encoder_convs)? })
     }
 }
 
@@ -472,6 +481,10 @@ fn parse_precision(s: &str) -> Result<Precision> {
     s.parse().map_err(|e: String| Error::arg("denoiser-weights", e))
 }
 
+fn parse_algorithm(s: &str) -> Result<ConvAlgorithm> {
+    s.parse().map_err(|e: String| Error::arg("encoder-convs", e))
+}
+
 fn parse_list<T: std::str::FromStr>(s: &str, flag: &'static str) -> Result<Vec<T>> {
     split_list(s).iter().map(|x| x.parse().map_err(|_| Error::arg(flag, format!("cannot parse `{x}`")))).collect()
 }
@@ -480,6 +493,7 @@ fn bench(a: BenchArgs) -> Result<()> {
     let opts = topodiffuser::bench::BenchOptions {
         backends: split_list(&a.backends).iter().map(|b| b.parse()).collect::<Result<_>>()?,
         denoiser_weights: split_list(&a.denoiser_weights).iter().map(|w| parse_precision(w)).collect::<Result<_>>()?,
+        encoder_convs: parse_algorithm(&a.encoder_convs)?,
         presets: split_list(&a.presets),
         samples: parse_list(&a.samples, "--samples")?,
         steps: parse_list(&a.steps, "--steps")?,

@@ -45,46 +45,89 @@ fn col_len(op: &Conv2d) -> usize {
 
 /// Scratch floats [`conv2d`] needs with `threads` workers (any path).
 pub fn scratch_len(op: &Conv2d, threads: usize) -> usize {
-    let packed =
-        if conv2d_winograd::eligible(op) { conv2d_winograd::scratch_len(op, threads) } else { conv2d_direct::scratch_len(op, threads) };
-    (threads * (col_len(op) + tile_cols(op) * op.cout)).max(packed)
+    let winograd = if conv2d_winograd::eligible(op) { conv2d_winograd::scratch_len(op, threads) } else { 0 };
+    (threads * (col_len(op) + tile_cols(op) * op.cout)).max(conv2d_direct::scratch_len(op, threads)).max(winograd)
 }
 
-/// `op`'s weights `w [cout, cin, k, k]` packed for the AVX-512 path that runs it (Winograd for the
-/// 3×3 stride-1 convolutions it takes, the direct kernel for other routed ones), or `None`
-/// where that path is missing (no AVX-512F, or an op neither takes): [`conv2d`] then runs im2col
-/// tiles and the `gemm` crate.
-pub fn pack(op: &Conv2d, w: &[f32]) -> Option<Vec<f32>> {
+/// How the CPU runs the encoder's 3×3 stride-1 convolutions.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ConvAlgorithm {
+    /// Winograd F(4×4, 3×3) ([`conv2d_winograd`]): a quarter of the multiply-adds, the sum
+    /// changed by rounding (up to ≈ 2e-5 of the outputs' typical magnitude).
+    #[default]
+    Winograd,
+    /// The direct kernel ([`conv2d_direct`]): the sum in the order the kernel reduces it.
+    Direct,
+}
+
+impl std::str::FromStr for ConvAlgorithm {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "winograd" => Ok(ConvAlgorithm::Winograd),
+            "direct" => Ok(ConvAlgorithm::Direct),
+            other => Err(format!("expected winograd or direct, got `{other}`")),
+        }
+    }
+}
+
+impl std::fmt::Display for ConvAlgorithm {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str(match self {
+            ConvAlgorithm::Winograd => "winograd",
+            ConvAlgorithm::Direct => "direct",
+        })
+    }
+}
+
+/// A convolution's weights packed at load for one AVX-512 kernel.
+#[derive(Clone, Debug)]
+pub struct Packed {
+    /// The kernel the layout is for: [`ConvAlgorithm::Winograd`] only for an op
+    /// [`conv2d_winograd::eligible`] takes, [`ConvAlgorithm::Direct`] for any op with a
+    /// [`conv2d_direct::route`].
+    pub algorithm: ConvAlgorithm,
+    pub weights: Vec<f32>,
+}
+
+/// `op`'s weights `w [cout, cin, k, k]` packed for the AVX-512 kernel that runs it: Winograd for
+/// the 3×3 stride-1 convolutions it takes when `algorithm` asks for it, the direct kernel for the
+/// other routed ones; `None` where neither applies (no AVX-512F, or an op no kernel takes), and
+/// [`conv2d`] then runs im2col tiles and the `gemm` crate.
+pub fn pack(op: &Conv2d, w: &[f32], algorithm: ConvAlgorithm) -> Option<Packed> {
     if !conv2d_direct::available() {
         None
-    } else if conv2d_winograd::eligible(op) {
-        Some(conv2d_winograd::pack(op, w))
+    } else if algorithm == ConvAlgorithm::Winograd && conv2d_winograd::eligible(op) {
+        Some(Packed { algorithm, weights: conv2d_winograd::pack(op, w) })
     } else {
-        conv2d_direct::route(op).map(|_| conv2d_direct::pack(op, w))
+        conv2d_direct::route(op).map(|_| Packed { algorithm: ConvAlgorithm::Direct, weights: conv2d_direct::pack(op, w) })
     }
 }
 
 /// `y = act(conv(x, w) + b + residual)`; `x [cin, h, w]`, `w [cout, cin, k, k]`, `y [cout, oh, ow]`.
 ///
-/// With `packed` (the weights as [`pack`] returns them) it runs the AVX-512 path `pack` chose;
+/// With `packed` (the weights as [`pack`] returns them) it runs the kernel they are packed for;
 /// otherwise im2col tiles and the `gemm` crate.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(
     op: &Conv2d,
     x: &[f32],
     w: &[f32],
-    packed: Option<&[f32]>,
+    packed: Option<&Packed>,
     b: &[f32],
     residual: Option<&[f32]>,
     y: &mut [f32],
     scratch: &mut [f32],
     threads: usize,
 ) {
-    if let Some(packed) = packed {
-        if conv2d_winograd::eligible(op) {
-            return conv2d_winograd::conv2d(op, x, packed, b, residual, y, scratch, threads);
+    match packed {
+        Some(Packed { algorithm: ConvAlgorithm::Winograd, weights }) => {
+            return conv2d_winograd::conv2d(op, x, weights, b, residual, y, scratch, threads);
         }
-        return conv2d_direct::conv2d(op, x, packed, b, residual, y, scratch, threads);
+        Some(Packed { algorithm: ConvAlgorithm::Direct, weights }) => {
+            return conv2d_direct::conv2d(op, x, weights, b, residual, y, scratch, threads);
+        }
+        None => {}
     }
     let p_all = op.oh * op.ow;
     let kk = op.cin * op.k * op.k;
@@ -210,13 +253,15 @@ mod tests {
         let b = init_normals(3, "b", cout);
         let r = with_res.then(|| init_normals(4, "r", cout * oh * ow));
         let want = reference(&op, &x, &wt, &b, r.as_deref());
-        // The path `pack` picks, and the direct kernel on its own where Winograd took the op.
+        // Both algorithms (the same direct kernel twice where Winograd does not take the op).
         let mut paths = vec![("im2col + gemm", None)];
         if conv2d_direct::available() {
-            if conv2d_winograd::eligible(&op) {
-                paths.push(("winograd", pack(&op, &wt)));
+            for algorithm in [ConvAlgorithm::Winograd, ConvAlgorithm::Direct] {
+                let packed = pack(&op, &wt, algorithm);
+                let expect = if conv2d_winograd::eligible(&op) { algorithm } else { ConvAlgorithm::Direct };
+                assert_eq!(packed.as_ref().map(|p| p.algorithm), Some(expect), "k{k} s{stride}: packed for the wrong kernel");
+                paths.push((if expect == ConvAlgorithm::Winograd { "winograd" } else { "direct" }, packed));
             }
-            paths.push(("direct", conv2d_direct::route(&op).map(|_| conv2d_direct::pack(&op, &wt))));
         } else {
             eprintln!("no AVX-512F: the direct and Winograd conv2d paths are not tested on this CPU");
         }
@@ -224,10 +269,7 @@ mod tests {
             for threads in [1, 2] {
                 let mut y = vec![f32::NAN; cout * oh * ow];
                 let mut s = vec![0f32; scratch_len(&op, threads)];
-                match (path, packed.as_deref()) {
-                    ("direct", Some(p)) => conv2d_direct::conv2d(&op, &x, p, &b, r.as_deref(), &mut y, &mut s, threads),
-                    (_, p) => conv2d(&op, &x, &wt, p, &b, r.as_deref(), &mut y, &mut s, threads),
-                }
+                conv2d(&op, &x, &wt, packed.as_ref(), &b, r.as_deref(), &mut y, &mut s, threads);
                 let max_err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
                 // f32 accumulation against an f64 reference over ≤ 9·cin terms of unit size;
                 // Winograd's transforms add their own rounding (`conv2d_winograd::tolerance`).

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use topodiffuser::weights::{TensorFile, WeightSource};
-use topodiffuser::{rng, BackendChoice, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
+use topodiffuser::{rng, BackendChoice, CpuOptions, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
 
 /// Activations: |a − b| ≤ REL · max(|b|, rms(b)) element-wise.
 pub const REL: f32 = 1e-4;
@@ -64,6 +64,10 @@ impl Golden {
     }
 
     pub fn predictor(&self, backend: BackendChoice) -> Predictor {
+        self.predictor_with(backend, CpuOptions::default())
+    }
+
+    pub fn predictor_with(&self, backend: BackendChoice, cpu: CpuOptions) -> Predictor {
         let source = if self.weights_inline() {
             let mut weights = TensorFile::open(fixture_path(&self.name)).unwrap();
             FIXTURE_TENSORS.iter().for_each(|n| weights.remove(n));
@@ -71,7 +75,7 @@ impl Golden {
         } else {
             WeightSource::init(self.init_seed)
         };
-        Predictor::from_source(self.config.clone(), &source, false, backend, self.samples).unwrap()
+        Predictor::from_source_with(self.config.clone(), &source, false, backend, self.samples, cpu).unwrap()
     }
 
     pub fn supplied_noise(&self) -> Noise {
