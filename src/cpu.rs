@@ -548,7 +548,7 @@ impl Backend for CpuBackend {
         if self.options.denoiser_weights == Precision::F16 {
             name += ", f16 denoiser weights";
         }
-        if self.options.encoder_convs == ConvAlgorithm::Direct {
+        if self.options.encoder_convs == ConvAlgorithm::Direct && conv2d::has_packed_kernels() {
             name += ", direct encoder convs";
         }
         name + ")"

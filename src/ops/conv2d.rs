@@ -80,6 +80,12 @@ impl std::fmt::Display for ConvAlgorithm {
     }
 }
 
+/// Whether this CPU runs the AVX-512 kernels [`pack`] packs for (otherwise every convolution runs
+/// im2col tiles and the `gemm` crate, whatever the [`ConvAlgorithm`]).
+pub fn has_packed_kernels() -> bool {
+    conv2d_direct::available()
+}
+
 /// A convolution's weights packed at load for one AVX-512 kernel.
 #[derive(Clone, Debug)]
 pub struct Packed {
@@ -95,7 +101,7 @@ pub struct Packed {
 /// other routed ones; `None` where neither applies (no AVX-512F, or an op no kernel takes), and
 /// [`conv2d`] then runs im2col tiles and the `gemm` crate.
 pub fn pack(op: &Conv2d, w: &[f32], algorithm: ConvAlgorithm) -> Option<Packed> {
-    if !conv2d_direct::available() {
+    if !has_packed_kernels() {
         None
     } else if algorithm == ConvAlgorithm::Winograd && conv2d_winograd::eligible(op) {
         Some(Packed { algorithm, weights: conv2d_winograd::pack(op, w) })

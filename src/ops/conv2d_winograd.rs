@@ -7,14 +7,15 @@
 //! GEMMs, `M_ξ [cout, tiles] = U_ξ [cout, cin] · V_ξ [cin, tiles]` for the 36 positions ξ of the
 //! transformed patch, with 4× fewer multiply-adds than the direct convolution. The result differs
 //! from the direct sum by rounding: up to ≈ 2e-5 of the outputs' typical magnitude in the test
-//! below, about ten times F(2×2, 3×3)'s (this module's first version, 20–30 % slower).
+//! below, 2–10× F(2×2, 3×3)'s (this module's first version, which took 1.2–1.5× the time).
 //!
-//! Each thread takes a contiguous range of tiles (rows of tiles, flattened) in chunks small
-//! enough that a chunk's transformed input `V [36][cin][n]` stays in L2: it transforms the
-//! chunk's input, then for each block of [`MR`] output channels runs the 36 GEMMs with the direct
-//! convolution's register kernel (a 1×1 convolution over `V_ξ`) into a small `M` and transforms
-//! that back into the output, adding bias and residual and applying the ReLU on the way. The
-//! transforms run on 16 tiles of a row at a time, one per lane.
+//! Each worker takes a contiguous range of tiles (rows of tiles, flattened; on a small map also a
+//! group of output channels, [`split`]) in chunks small enough that a chunk's transformed input
+//! `V [36][cin][n]` and products `M [36][MR][n]` stay in L2: it transforms the chunk's input,
+//! then for each block of [`MR`] output channels runs the 36 GEMMs with the direct convolution's
+//! register kernel (a 1×1 convolution over `V_ξ`) into `M` and transforms that back into the
+//! output, adding bias and residual and applying the ReLU on the way. The transforms run on 16
+//! tiles of a row at a time, one per lane.
 //!
 //! Weights are packed once at load: `U = G g Gᵀ` per (output, input) channel pair, laid out per
 //! ξ as the direct kernel's `[⌈cout/MR⌉][cin][MR]` blocks.
@@ -27,8 +28,8 @@ use crate::plan::{Act, Conv2d};
 const P: usize = 36;
 /// Tiles per GEMM column block (the direct kernel's 32 lanes).
 const NR: usize = 32;
-/// Floats of one chunk's transformed input, 384 KiB (192 KiB measured the same, 768 KiB up to
-/// 10 % slower: docs/PERFORMANCE.md).
+/// Floats of one chunk's transformed input, 384 KiB (192 KiB measured the same, 768 KiB 0–10 %
+/// slower, 1.5 MiB up to 27 % slower: docs/PERFORMANCE.md).
 const V_FLOATS: usize = 96 * 1024;
 /// Most tiles per chunk.
 const MAX_TILES: usize = 512;
@@ -37,7 +38,7 @@ const MAX_TILES: usize = 512;
 /// and residual. Every such convolution of the model runs faster this way, the 5-channel stem
 /// included (docs/PERFORMANCE.md); the road head (a sigmoid) stays on the direct kernel.
 pub fn eligible(op: &Conv2d) -> bool {
-    op.k == 3 && op.stride == 1 && op.pad == 1 && op.oh == op.h && op.ow == op.w && matches!(op.act, Act::None | Act::Relu)
+    op.cin > 0 && op.k == 3 && op.stride == 1 && op.pad == 1 && op.oh == op.h && op.ow == op.w && matches!(op.act, Act::None | Act::Relu)
 }
 
 /// Tiles across and down the output.
@@ -45,7 +46,9 @@ fn grid(op: &Conv2d) -> (usize, usize) {
     (op.oh.div_ceil(4), op.ow.div_ceil(4))
 }
 
-/// Tiles per chunk: whole column blocks, `V` within [`V_FLOATS`].
+/// Tiles per chunk: whole column blocks, with `V` within [`V_FLOATS`] but at least one block (so
+/// `V` is larger for cin > 85), and at most [`MAX_TILES`] (for small cin, where `M`, 36 · 12
+/// floats a tile, outgrows `V`).
 fn chunk_tiles(op: &Conv2d) -> usize {
     (V_FLOATS / (P * op.cin) / NR * NR).clamp(NR, MAX_TILES)
 }
@@ -67,6 +70,7 @@ pub fn pack(op: &Conv2d, w: &[f32]) -> Vec<f32> {
         [0.0, 0.0, 1.0],
     ];
     let (cout, cin) = (op.cout, op.cin);
+    assert!(w.len() >= cout * cin * 9, "winograd pack: {} weights for {cout}×{cin}×3×3", w.len());
     let mut u = vec![vec![0f32; cout * cin]; P];
     for (pair, g) in w.chunks_exact(9).take(cout * cin).enumerate() {
         for a in 0..6 {
@@ -125,29 +129,46 @@ pub fn conv2d(
     assert!(scratch.len() >= scratch_len(op, threads), "conv2d: scratch too small");
     let (th, tw) = grid(op);
     let tiles = th * tw;
-    let per = tiles.div_ceil(threads).div_ceil(NR) * NR;
+    let (parts, groups) = split(op, threads);
+    let per = tiles.div_ceil(NR).div_ceil(parts) * NR;
+    let blocks_per_group = op.cout.div_ceil(MR).div_ceil(groups);
     let nt = chunk_tiles(op);
     let out = OutPtr(y.as_mut_ptr());
-    let work = |tid: usize, s: &mut [f32]| {
+    // Worker `id` takes tile range `id / groups` and output-channel group `id % groups`.
+    let work = |id: usize, s: &mut [f32]| {
         let (v, m) = s.split_at_mut(P * v_stride(op.cin, nt));
-        let end = ((tid + 1) * per).min(tiles);
-        for t0 in (tid * per..end).step_by(nt) {
+        let (part, group) = (id / groups, id % groups);
+        let channels = (group * blocks_per_group * MR).min(op.cout)..((group + 1) * blocks_per_group * MR).min(op.cout);
+        let end = ((part + 1) * per).min(tiles);
+        for t0 in (part * per..end).step_by(nt) {
             let t1 = (t0 + nt).min(end);
             // SAFETY: AVX-512F is present (asserted); the slices were checked above, and this
-            // thread alone writes the outputs of tiles t0..t1.
-            unsafe { chunk(op, x, packed, b, residual, out, t0, t1, v, m) };
+            // worker alone writes these channels' outputs of tiles t0..t1.
+            unsafe { chunk(op, x, packed, b, residual, out, t0, t1, channels.clone(), v, m) };
         }
     };
-    if threads == 1 {
+    let workers = parts * groups;
+    if workers == 1 {
         work(0, scratch);
     } else {
         use rayon::prelude::*;
-        scratch[..threads * per_thread(op)].par_chunks_mut(per_thread(op)).enumerate().for_each(|(tid, s)| work(tid, s));
+        scratch[..workers * per_thread(op)].par_chunks_mut(per_thread(op)).enumerate().for_each(|(id, s)| work(id, s));
     }
+}
+
+/// How `threads` workers share the op: `(tile ranges, output-channel groups per range)`. Tiles
+/// go in whole 32-tile GEMM blocks (a partial block costs a kernel call like a whole one), so a
+/// small map can have fewer blocks than there are threads (35 tiles at 19×25, 2 blocks); the
+/// spare workers then split the output channels, each transforming its tiles' input itself.
+fn split(op: &Conv2d, threads: usize) -> (usize, usize) {
+    let (th, tw) = grid(op);
+    let parts = threads.min((th * tw).div_ceil(NR)).max(1);
+    (parts, (threads / parts).clamp(1, op.cout.div_ceil(MR)))
 }
 
 /// Each row of tiles that `t0..t1` meets, as `(tile row, first column, last column + 1,
 /// position in the chunk of the first column)`.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn segments(tw: usize, t0: usize, t1: usize) -> impl Iterator<Item = (usize, usize, usize, usize)> {
     (t0 / tw..t1.div_ceil(tw)).map(move |i| {
         let (j0, j1) = (t0.saturating_sub(i * tw).min(tw), (t1 - i * tw).min(tw));
@@ -156,6 +177,7 @@ fn segments(tw: usize, t0: usize, t1: usize) -> impl Iterator<Item = (usize, usi
 }
 
 /// Lanes `lo..hi` of 32 (clamped), as a mask.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn lanes(lo: isize, hi: isize) -> u32 {
     let (lo, hi) = (lo.clamp(0, 32) as u32, hi.clamp(0, 32) as u32);
     let upto = |n: u32| if n >= 32 { u32::MAX } else { (1u32 << n) - 1 };
@@ -180,6 +202,7 @@ unsafe fn chunk(
     out: OutPtr,
     t0: usize,
     t1: usize,
+    channels: std::ops::Range<usize>,
     v: &mut [f32],
     m: &mut [f32],
 ) {
@@ -250,8 +273,8 @@ unsafe fn chunk(
     let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
     let hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
     let (pair_lo, pair_hi) = (_mm512_setr_epi64(0, 8, 1, 9, 2, 10, 3, 11), _mm512_setr_epi64(4, 12, 5, 13, 6, 14, 7, 15));
-    for (blk, co0) in (0..cout).step_by(MR).enumerate() {
-        let rows = (cout - co0).min(MR);
+    for co0 in channels.step_by(MR) {
+        let (blk, rows) = (co0 / MR, (cout - co0).min(MR));
         for xi in 0..P {
             let u = packed[xi * blocked + blk * cin * MR..].as_ptr();
             for q in (0..n).step_by(NR) {
@@ -275,8 +298,8 @@ unsafe fn chunk(
                     let mv: [__m512; P] = std::array::from_fn(|xi| unsafe { _mm512_maskz_loadu_ps(keep, mp.add(xi * ms + r * n + p)) });
                     // Down the columns of M, then along the rows: t[c] = Aᵀ M[·][c], y[dy] = Aᵀ t[·][dy].
                     let t: [[__m512; 4]; 6] = std::array::from_fn(|c| at6(std::array::from_fn(|k| mv[6 * k + c])));
-                    let rows: [[__m512; 4]; 4] = std::array::from_fn(|dy| at6(std::array::from_fn(|c| t[c][dy])));
-                    for (dy, yr) in rows.iter().enumerate() {
+                    let out_rows: [[__m512; 4]; 4] = std::array::from_fn(|dy| at6(std::array::from_fn(|c| t[c][dy])));
+                    for (dy, yr) in out_rows.iter().enumerate() {
                         let oy = 4 * i + dy;
                         if oy >= op.oh {
                             continue;
@@ -360,6 +383,7 @@ unsafe fn chunk(
     _: OutPtr,
     _: usize,
     _: usize,
+    _: std::ops::Range<usize>,
     _: &mut [f32],
     _: &mut [f32],
 ) {
@@ -390,7 +414,8 @@ mod tests {
         let r = with_res.then(|| init_normals(4, "r", cout * h * w));
         let want = conv2d::reference(&op, &x, &wt, &b, r.as_deref());
         let packed = pack(&op, &wt);
-        for threads in [1, 2] {
+        // Up to 5 workers: tile ranges, output-channel groups, and both.
+        for threads in [1, 2, 5] {
             let mut y = vec![f32::NAN; cout * h * w];
             let mut s = vec![f32::NAN; scratch_len(&op, threads)];
             conv2d(&op, &x, &packed, &b, r.as_deref(), &mut y, &mut s, threads);
