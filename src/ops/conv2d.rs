@@ -126,14 +126,12 @@ pub fn conv2d(
     scratch: &mut [f32],
     threads: usize,
 ) {
-    match packed {
-        Some(Packed { algorithm: ConvAlgorithm::Winograd, weights }) => {
-            return conv2d_winograd::conv2d(op, x, weights, b, residual, y, scratch, threads);
-        }
-        Some(Packed { algorithm: ConvAlgorithm::Direct, weights }) => {
-            return conv2d_direct::conv2d(op, x, weights, b, residual, y, scratch, threads);
-        }
-        None => {}
+    if let Some(p) = packed {
+        let kernel = match p.algorithm {
+            ConvAlgorithm::Winograd => conv2d_winograd::conv2d,
+            ConvAlgorithm::Direct => conv2d_direct::conv2d,
+        };
+        return kernel(op, x, &p.weights, b, residual, y, scratch, threads);
     }
     let p_all = op.oh * op.ow;
     let kk = op.cin * op.k * op.k;
@@ -260,13 +258,13 @@ mod tests {
         let r = with_res.then(|| init_normals(4, "r", cout * oh * ow));
         let want = reference(&op, &x, &wt, &b, r.as_deref());
         // Both algorithms (the same direct kernel twice where Winograd does not take the op).
-        let mut paths = vec![("im2col + gemm", None)];
+        let mut paths = vec![("im2col + gemm".to_string(), None)];
         if conv2d_direct::available() {
             for algorithm in [ConvAlgorithm::Winograd, ConvAlgorithm::Direct] {
                 let packed = pack(&op, &wt, algorithm);
                 let expect = if conv2d_winograd::eligible(&op) { algorithm } else { ConvAlgorithm::Direct };
                 assert_eq!(packed.as_ref().map(|p| p.algorithm), Some(expect), "k{k} s{stride}: packed for the wrong kernel");
-                paths.push((if expect == ConvAlgorithm::Winograd { "winograd" } else { "direct" }, packed));
+                paths.push((expect.to_string(), packed));
             }
         } else {
             eprintln!("no AVX-512F: the direct and Winograd conv2d paths are not tested on this CPU");
