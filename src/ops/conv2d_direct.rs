@@ -547,7 +547,7 @@ impl Kernel<'_> {
             wp = wp.wrapping_add(MR);
         }
         // SAFETY: forwarded from the caller.
-        unsafe { self.store::<R>(&acc) };
+        unsafe { self.store::<R>(acc) };
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -573,16 +573,21 @@ impl Kernel<'_> {
             }
         }
         // SAFETY: forwarded from the caller.
-        unsafe { self.store::<R>(&acc) };
+        unsafe { self.store::<R>(acc) };
     }
 
     /// Bias, residual and ReLU on the accumulators, then the block's masked stores.
+    ///
+    /// The accumulators come by value: passed by reference, their address escaped into this call
+    /// (which the compiler does not inline), and the compiler then wrote all of them to the stack
+    /// after every reduction step in case a load in the loop read them, one store per FMA. That
+    /// halved the kernel's rate (1×1 convs on L1-resident data: 60 → 120 GFLOP/s on one core).
     ///
     /// # Safety
     /// As [`Kernel::run`]'s.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn store<const R: usize>(&self, acc: &[[std::arch::x86_64::__m512; 2]; R]) {
+    unsafe fn store<const R: usize>(&self, acc: [[std::arch::x86_64::__m512; 2]; R]) {
         use std::arch::x86_64::*;
         let (m0, m1) = (self.tail as u16, (self.tail >> 16) as u16);
         for (r, a) in acc.iter().enumerate() {
