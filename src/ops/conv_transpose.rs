@@ -37,8 +37,22 @@ pub fn conv_transpose2d(
         let hi = (len + op.pad).saturating_sub(tap).div_ceil(s).clamp(lo, n_in);
         (lo, hi)
     };
+    let pairs = op.k == 3 && s == 2 && op.pad == 1 && super::skinny_gemm::available();
     y[..op.cout * plane].par_chunks_mut(plane).enumerate().for_each(|(co, out)| {
         act::bias_act(Act::None, out, add.map(|a| &a[co * plane..][..plane]), b[co], None);
+        if pairs {
+            let taps: [&[f32]; 9] = std::array::from_fn(|t| &col[(co * 9 + t) * hw..][..hw]);
+            for ky in 0..3 {
+                let (y_lo, y_hi) = range(ky, op.h, op.oh);
+                for iy in y_lo..y_hi {
+                    let row = &mut out[(2 * iy + ky - 1) * op.ow..][..op.ow];
+                    let tap = |kx: usize| &taps[3 * ky + kx][iy * op.w..][..op.w];
+                    // SAFETY: AVX-512F is present (checked above).
+                    unsafe { add_pairs(row, tap(1), tap(2), tap(0)) };
+                }
+            }
+            return;
+        }
         for ky in 0..k {
             let (y_lo, y_hi) = range(ky, op.h, op.oh);
             for kx in 0..k {
@@ -54,6 +68,49 @@ pub fn conv_transpose2d(
             }
         }
     });
+}
+
+/// One output row of a k3 s2 p1 transposed conv from one input row's three column taps: column
+/// `2i` gets `centre[i]` (kx = 1), column `2i + 1` gets `right[i] + left[i + 1]` (kx = 2 from
+/// input column i, kx = 0 from i + 1). Sixteen input columns at a time, interleaved by two
+/// permutes (the scalar scatter, one column in two, did not vectorise).
+///
+/// # Safety
+/// AVX-512F must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn add_pairs(row: &mut [f32], centre: &[f32], right: &[f32], left: &[f32]) {
+    use std::arch::x86_64::*;
+    let w = centre.len();
+    assert!(right.len() == w && left.len() == w && row.len() <= 2 * w);
+    let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+    let hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    let lanes = |n: usize| if n >= 16 { u16::MAX } else { ((1u32 << n) - 1) as u16 };
+    for i in (0..w).step_by(16) {
+        let (m, m_left) = (lanes(w - i), lanes(w - i - 1));
+        // SAFETY: the masks keep every load inside its slice (`left` is read from i + 1), and
+        // the stores inside `row`.
+        unsafe {
+            let even = _mm512_maskz_loadu_ps(m, centre.as_ptr().add(i));
+            let odd = _mm512_add_ps(_mm512_maskz_loadu_ps(m, right.as_ptr().add(i)), _mm512_maskz_loadu_ps(m_left, left.as_ptr().add(i + 1)));
+            let at = 2 * i;
+            for (k, idx) in [lo, hi].into_iter().enumerate() {
+                let start = at + 16 * k;
+                if start >= row.len() {
+                    break;
+                }
+                let keep = lanes(row.len() - start);
+                let dst = row.as_mut_ptr().add(start);
+                let sum = _mm512_add_ps(_mm512_maskz_loadu_ps(keep, dst), _mm512_permutex2var_ps(even, idx, odd));
+                _mm512_mask_storeu_ps(dst, keep, sum);
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn add_pairs(_: &mut [f32], _: &[f32], _: &[f32], _: &[f32]) {
+    unreachable!("the AVX-512 scatter is x86-64 only")
 }
 
 #[cfg(test)]
@@ -87,32 +144,20 @@ mod tests {
 
     #[test]
     fn conv_transpose2d_matches_scatter_reference_with_output_padding() {
-        // 5x7 → 10x13: output_padding (1, 0) of a k3 s2 p1 transposed conv.
-        let op = ConvTranspose2d {
-            input: 0,
-            output: 1,
-            weight: 0,
-            bias: 1,
-            add: None,
-            cin: 4,
-            cout: 3,
-            h: 5,
-            w: 7,
-            oh: 10,
-            ow: 13,
-            k: 3,
-            stride: 2,
-            pad: 1,
-        };
-        let x = init_normals(1, "x", 4 * 35);
-        let w = init_normals(2, "w", 4 * 3 * 9);
-        let b = init_normals(3, "b", 3);
-        let want = reference_2d(&op, &x, &w, &b);
-        let mut y = vec![0f32; 3 * 130];
-        let mut s = vec![0f32; scratch_len_2d(&op)];
-        conv_transpose2d(&op, &x, &w, &b, None, &mut y, &mut s, 2);
-        for (a, b) in y.iter().zip(&want) {
-            assert!((*a as f64 - b).abs() < 1e-5);
+        // k3 s2 p1 with output_padding (1, 0), (0, 1) and (1, 1); rows of less than one vector
+        // and of several (37 and 50 input columns), and a k2 s2 p0 conv for the generic scatter.
+        for (h, w, oh, ow, k, pad) in [(5, 7, 10, 13, 3, 1), (9, 37, 17, 74, 3, 1), (4, 50, 8, 100, 3, 1), (3, 5, 6, 10, 2, 0)] {
+            let (cin, cout) = (4, 3);
+            let op = ConvTranspose2d { input: 0, output: 1, weight: 0, bias: 1, add: None, cin, cout, h, w, oh, ow, k, stride: 2, pad };
+            let x = init_normals(1, "x", cin * h * w);
+            let wt = init_normals(2, "w", cin * cout * k * k);
+            let b = init_normals(3, "b", cout);
+            let want = reference_2d(&op, &x, &wt, &b);
+            let mut y = vec![f32::NAN; cout * oh * ow];
+            let mut s = vec![0f32; scratch_len_2d(&op)];
+            conv_transpose2d(&op, &x, &wt, &b, None, &mut y, &mut s, 2);
+            let err = y.iter().zip(&want).map(|(a, b)| (*a as f64 - b).abs()).fold(0f64, f64::max);
+            assert!(err < 1e-5, "{h}×{w} → {oh}×{ow} k{k}: max error {err}");
         }
     }
 }
