@@ -389,20 +389,29 @@ impl Prefetch {
 
     /// Lines `range` of [`Prefetch::len`].
     fn issue(&self, range: std::ops::Range<usize>) {
-        for i in range {
-            let (c, l) = (i / self.lines, 16 * (i % self.lines));
+        if range.is_empty() {
+            return;
+        }
+        // Channel `c` and line `l` of the first, then counted on (one division per call, not
+        // one per line).
+        let (mut c, mut l) = (range.start / self.lines, range.start % self.lines);
+        for _ in range {
             let at = if c < self.cin {
-                self.x.wrapping_add(c * self.x_plane + l)
+                self.x.wrapping_add(c * self.x_plane + 16 * l)
             } else if c < self.cin + self.cout {
-                self.out.wrapping_add((c - self.cin) * self.y_plane + l)
+                self.out.wrapping_add((c - self.cin) * self.y_plane + 16 * l)
             } else {
-                self.residual.unwrap_or(self.out).wrapping_add((c - self.cin - self.cout) * self.y_plane + l)
+                self.residual.unwrap_or(self.out).wrapping_add((c - self.cin - self.cout) * self.y_plane + 16 * l)
             };
             #[cfg(target_arch = "x86_64")]
             // SAFETY: a prefetch is a hint; it never faults, whatever the address.
             unsafe {
                 std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(at as *const i8)
             };
+            l += 1;
+            if l == self.lines {
+                (c, l) = (c + 1, 0);
+            }
         }
     }
 }
