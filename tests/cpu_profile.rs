@@ -6,7 +6,7 @@
 //!
 //! Warm repetitions keep an op's weights and input in cache, so ops run faster here than inside
 //! a real prediction: the denoiser's ≈ 9 MB of weights stream through once per step there, and
-//! each encoder op reads an input the previous op left in L3 or memory (≈ 1.3–1.5× the warm time
+//! each encoder op reads an input the previous op left in L3 or memory (≈ 1.1–1.5× the warm time
 //! for the paper encoder; docs/PERFORMANCE.md). `TOP=N` prints N ops per table (default 15);
 //! `WEIGHTS=f16` stores the denoiser's weights as the executor's `CpuOptions` would, and
 //! `ENCODER=direct` runs the encoder's 3×3 stride-1 convs on the direct kernel instead of Winograd.
