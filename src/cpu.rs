@@ -5,9 +5,10 @@
 //! denoiser row is its own sample), so each core runs all N steps on its share of the K rows,
 //! with no synchronisation inside the loop. Per-op splitting through rayon was tried first and
 //! lost: the denoiser's ops take 10–80 µs, comparable to waking a sleeping worker thread. With
-//! at most [`team_max_rows`] rows (one core would idle, or both would stream all the weights for
-//! a few rows) the two cores instead run the loop as a team that splits each convolution's
-//! output channels and meets at a spinning barrier after every op ([`denoise_team`]).
+//! at most [`team_max_rows`] rows (where a step is bound by streaming the weights, which the row
+//! split makes both cores read in full) the two cores instead run the loop as a team: the
+//! U-Net's 128- and 256-channel convolutions split their output channels, the members meeting at
+//! a spinning barrier around them, and the rest runs by rows ([`denoise_team`]).
 //!
 //! Layouts: the U-Net's activations are kept channels-last with zero rows at both ends
 //! ([`step_layouts`], [`SeqLayout::ChannelsLast`]), so that the denoiser's convolutions read
@@ -152,6 +153,8 @@ pub struct CpuBackend {
     packed: Vec<Option<PackedBuf>>,
     /// Per parameter: the encoder's Conv2d weights packed for their AVX-512 kernel.
     packed_2d: Vec<Option<conv2d::Packed>>,
+    /// How a denoising team shares each op of the step ([`team_shares`]).
+    team_shares: Vec<Share>,
     options: CpuOptions,
     layouts: Vec<SeqLayout>,
     /// Per buffer, floats per denoiser row (per-row buffers; in their CPU layout) or in all (fixed).
@@ -326,24 +329,61 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
     }
 }
 
-/// Up to this many rows the denoising loop runs as a team (channels split per op); above it,
-/// rows split between the cores (each part runs every op on its rows, no synchronisation).
-/// The team halves the weights each core streams per step at the cost of meeting 36 times a
-/// step; f16 weights already halve the stream. Measured in session 5 (paper preset, 100 steps,
-/// ms per step, rows vs team, alternating prediction by prediction on one predictor, medians of
-/// 12): f32 K = 2 0.341 vs 0.294, K = 3 0.369 vs 0.340, K = 4 0.384 vs 0.397 and 0.379 vs 0.402,
-/// K = 5 0.412 vs 0.451; f16 K = 2 0.228 vs 0.228, K = 3 0.238 vs 0.278, K = 4 0.240 vs 0.349,
-/// K = 5 0.294 vs 0.412. (Session 4, before the paired blocks and f16: the team up to K = 4.)
+/// Up to this many rows the denoising loop runs as a team ([`denoise_team`]: the U-Net's heavy
+/// convolutions split by output channels, everything else by rows); above it, rows split between
+/// the cores (each part runs every op on its rows, no synchronisation). The team halves the
+/// weight bytes each core streams through the 128- and 256-channel levels at the cost of meeting
+/// about 24 times a step, and of reading half of each of their inputs from the other core; with
+/// more rows the arithmetic outweighs the stream, and f16 weights halve the stream already.
+/// Measured in session 7 (paper preset, 100 steps, ms per step, row split vs team, alternating
+/// prediction by prediction on one predictor, medians of 8–10): f32 K = 4 0.340 vs 0.290,
+/// K = 5 0.373 vs 0.320, K = 6 0.429 vs 0.365, K = 8 0.515 vs 0.471, K = 10 0.549 vs 0.542,
+/// K = 20 0.826 vs 0.923; f16 K = 3 0.197 vs 0.193, K = 4 0.214 vs 0.229, K = 5 0.257 vs 0.274.
+/// (Sessions 4–6 split every op by channels, with 36 meetings a step: the team paid only up to
+/// K = 3 in f32 and K = 2 in f16, and took 0.226 / 0.266 ms at K = 2 / 3 where this one takes
+/// 0.196 / 0.230.)
 pub fn team_max_rows(weights: Precision) -> usize {
     match weights {
-        Precision::F32 => 3,
-        Precision::F16 => 2,
+        Precision::F32 => 8,
+        Precision::F16 => 3,
     }
 }
 
-/// Two threads meeting between ops. They spin rather than sleep: the denoiser's ops take
-/// 10–80 µs, and waking a sleeping thread costs about as much (the per-op rayon split that
-/// session 2 tried lost 2× to it).
+/// How a denoising team shares an op ([`denoise_team`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Share {
+    /// Each member computes its part of the convolution's output channels for all rows.
+    Channels,
+    /// Each member runs the op on its own rows, as the row split does.
+    Rows,
+}
+
+/// Convolutions with at least this many weights are heavy: those of the U-Net's 128- and
+/// 256-channel levels (a 128→128 k3 conv has 128 · 128 · 3), 70 % of the paper U-Net's weight
+/// bytes. Measured at K = 1, 2 and 5 against spans from the 64-channel level on (slower: their
+/// inputs cross cores for little weight) and from the 256-channel level only (slower at K = 1–2,
+/// the same at K = 5).
+const HEAVY_WEIGHTS: usize = 128 * 128 * 3;
+
+/// Per op of the step, how the team shares it: by channels, every convolution from the first to
+/// the last heavy one (one stretch, so the members switch between the two ways twice a step);
+/// by rows, everything else.
+fn team_shares(plan: &Plan) -> Vec<Share> {
+    let weights = |op: &Op| match op {
+        Op::Conv1d(c) => Some(c.weight),
+        Op::ConvTranspose1d(c) => Some(c.weight),
+        _ => None,
+    };
+    let heavy = |op: &Op| weights(op).is_some_and(|w| plan.params[w].data.len() >= HEAVY_WEIGHTS);
+    let span = plan.step.iter().position(heavy).zip(plan.step.iter().rposition(heavy));
+    (plan.step.iter().enumerate())
+        .map(|(i, op)| match span {
+            Some((a, b)) if (a..=b).contains(&i) && weights(op).is_some() => Share::Channels,
+            _ => Share::Rows,
+        })
+        .collect()
+}
+
 struct SpinBarrier {
     arrived: AtomicUsize,
     generation: AtomicUsize,
@@ -390,43 +430,62 @@ impl Drop for PoisonOnPanic<'_> {
     }
 }
 
-/// One member of a two-thread team that runs all N denoising steps on all rows together: each
-/// convolution's output channels are split between the two ([`conv1d::channel_split`]), so each
-/// core streams half of the ≈ 9 MB of U-Net weights per step instead of all of it (the row
-/// split's cost at small K, where a step is bound by reading the weights); member 0 runs the
-/// other ops alone. The members meet at `barrier` after every op, each prefetching its part of
-/// the next op's weights while it waits (K = 1: 0.261–0.276 → 0.247–0.251 ms per step, K = 5:
-/// 1 % faster, in one process, prediction by prediction).
+/// One member of a two-thread team that runs all N denoising steps on all rows together. The
+/// convolutions [`team_shares`] shares by channels (the U-Net's 128- and 256-channel levels)
+/// split their output channels between the two ([`conv1d::channel_split`]), so each core streams
+/// half of their weights per step instead of all of them (the row split's cost at small K, where
+/// a step is bound by reading the weights); every other op runs on each member's own rows
+/// (`row_bufs`, `row_ctx`: member 0 takes the first ⌈K/2⌉), as the row split runs it. The
+/// members meet at `barrier` after each channel-split op and before the first of them, each
+/// prefetching its part of the next op's weights while it waits (session 5: K = 1 0.261–0.276 →
+/// 0.247–0.251 ms per step). `first_eps` holds this member's rows of the first step's ε̂.
 #[allow(clippy::too_many_arguments)]
 fn denoise_team(
     sh: &Shared,
-    mut bufs: Bufs,
+    bufs: Bufs,
+    mut row_bufs: Bufs,
     scratch: &mut [f32],
-    first_eps: Option<&mut [f32]>,
+    first_eps: &mut [f32],
     ctx: Ctx,
+    row_ctx: Ctx,
     coefs: &[StepCoefs],
+    shares: &[Share],
     member: usize,
     barrier: &SpinBarrier,
 ) {
     let _poison = PoisonOnPanic(barrier);
-    let mut first_eps = first_eps;
     let ops = &sh.plan.step;
-    // This member's output channels of a convolution; member 0 runs any other op alone.
+    // This member's output channels of a convolution shared by channels.
     let part = |cout: usize, mid: usize| if member == 0 { 0..mid } else { mid..cout };
     let conv_part = |c: &Conv1d| part(c.cout, conv1d::channel_split(c.cout, conv1d::per_group(c)));
     let transposed_part = |c: &ConvTranspose1d| part(c.cout, conv1d::channel_split(c.cout, 1));
-    // The packed weights this member reads for an op (prefetched while it waits for the op before;
-    // all of a transposed convolution's, whose phases interleave the two members' parts).
-    let mine = |op: &Op| -> &[u8] {
-        match op {
-            Op::Conv1d(c) => conv1d::packed_channels(c, packed(sh, c.weight), conv_part(c)).bytes(),
-            Op::ConvTranspose1d(c) => packed(sh, c.weight).bytes(),
+    // The packed weights this member reads for op `i` (prefetched while it waits for the op
+    // before): its part of a convolution shared by channels (all of a transposed one's, whose
+    // phases interleave the two parts); all of one it runs on its rows.
+    let mine = |i: usize| -> &[u8] {
+        match (&ops[i], shares[i]) {
+            (Op::Conv1d(c), Share::Channels) => conv1d::packed_channels(c, packed(sh, c.weight), conv_part(c)).bytes(),
+            (Op::Conv1d(c), Share::Rows) => packed(sh, c.weight).bytes(),
+            (Op::ConvTranspose1d(c), _) => packed(sh, c.weight).bytes(),
             _ => &[],
         }
     };
     for (j, coefs) in coefs.iter().enumerate() {
         let ctx = Ctx { step: Some(coefs), ..ctx };
-        for (oi, op) in ops.iter().enumerate() {
+        let row_ctx = Ctx { step: Some(coefs), ..row_ctx };
+        for (i, op) in ops.iter().enumerate() {
+            let next = (i + 1) % ops.len();
+            if shares[i] == Share::Rows {
+                if j == 0 {
+                    keep_first_eps(op, &row_bufs, first_eps);
+                }
+                // Only this member's rows: the other member's are its own until they meet.
+                run(sh, op, &mut row_bufs, scratch, &row_ctx, 1);
+                if shares[next] == Share::Channels {
+                    barrier.wait(mine(next));
+                }
+                continue;
+            }
             let out = op.output();
             let (y, len) = match bufs.slots[out] {
                 Slot::Raw(y, len) => (y, len),
@@ -463,15 +522,9 @@ fn denoise_team(
                         };
                     }
                 }
-                _ if member == 0 => {
-                    if let (0, Some(first)) = (j, first_eps.as_deref_mut()) {
-                        keep_first_eps(op, &bufs, first);
-                    }
-                    run(sh, op, &mut bufs, scratch, &ctx, 1);
-                }
-                _ => {}
+                _ => unreachable!("team_shares shares only convolutions by channels"),
             }
-            barrier.wait(mine(&ops[(oi + 1) % ops.len()]));
+            barrier.wait(mine(next));
         }
     }
 }
@@ -527,7 +580,22 @@ impl CpuBackend {
         }
         let first_eps = vec![0f32; max_rows * 2 * plan.waypoints];
         let scratch = [vec![0f32; len], vec![0f32; step_len]];
-        CpuBackend { bufs, arena, placement, scratch, first_eps, packed, packed_2d, options, layouts, row_lens, max_rows, threads }
+        let team_shares = team_shares(plan);
+        CpuBackend {
+            bufs,
+            arena,
+            placement,
+            scratch,
+            first_eps,
+            packed,
+            packed_2d,
+            team_shares,
+            options,
+            layouts,
+            row_lens,
+            max_rows,
+            threads,
+        }
     }
 }
 
@@ -579,19 +647,37 @@ impl Backend for CpuBackend {
         trajectory::init_sample(req.noise, rows, t, &mut self.bufs[plan.sample]);
         let per = 2 * t;
         if !req.coefs.is_empty() && self.threads >= 2 && rows <= team_max_rows(self.options.denoiser_weights) {
+            let rows_a = rows.div_ceil(2);
             // One raw pointer per buffer, taken once and shared by both members' views.
             let raw: Vec<(*mut f32, usize)> = self.bufs.iter_mut().map(|b| (b.as_mut_ptr(), b.len())).collect();
             let slots = || -> Vec<Slot> { raw.iter().map(|&(ptr, len)| Slot::Raw(ptr, len)).collect() };
+            // A member's own rows of each per-row buffer, for the ops it shares by rows.
+            let row_slots = |r0: usize, n: usize| -> Vec<Slot> {
+                (raw.iter().zip(&plan.buffers).zip(&self.row_lens))
+                    .map(|((&(ptr, len), desc), &row)| match desc.extent {
+                        Extent::PerRow => Slot::Raw(ptr.wrapping_add(r0 * row), n * row),
+                        Extent::Fixed => Slot::Raw(ptr, len),
+                    })
+                    .collect()
+            };
             let (team_a, team_b) = (slots(), slots());
+            let (rows_view_a, rows_view_b) = (row_slots(0, rows_a), row_slots(rows_a, rows - rows_a));
             let [scratch_a, scratch_b] = &mut self.scratch;
-            let first = &mut self.first_eps[..rows * per];
+            let (first_a, first_b) = self.first_eps[..rows * per].split_at_mut(rows_a * per);
             let barrier = SpinBarrier::new();
             let coefs = req.coefs;
+            let ctx_a = Ctx { rows: rows_a, ..ctx };
+            let ctx_b = Ctx { rows: rows - rows_a, row0: rows_a, ..ctx };
+            let shares = &self.team_shares;
             // Member 1 gets a thread of its own, not a rayon job: a job might wait for a busy
             // worker while member 0 spins at the barrier for it.
             std::thread::scope(|scope| {
-                let member_1 = scope.spawn(|| denoise_team(&sh, Bufs::new(team_b, &mut []), scratch_b, None, ctx, coefs, 1, &barrier));
-                denoise_team(&sh, Bufs::new(team_a, &mut []), scratch_a, Some(first), ctx, coefs, 0, &barrier);
+                let member_1 = scope.spawn(|| {
+                    let (bufs, rows_view) = (Bufs::new(team_b, &mut []), Bufs::new(rows_view_b, &mut []));
+                    denoise_team(&sh, bufs, rows_view, scratch_b, first_b, ctx, ctx_b, coefs, shares, 1, &barrier)
+                });
+                let (bufs, rows_view) = (Bufs::new(team_a, &mut []), Bufs::new(rows_view_a, &mut []));
+                denoise_team(&sh, bufs, rows_view, scratch_a, first_a, ctx, ctx_a, coefs, shares, 0, &barrier);
                 member_1.join().expect("denoising team member panicked");
             });
         } else if !req.coefs.is_empty() {

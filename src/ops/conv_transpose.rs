@@ -92,7 +92,8 @@ unsafe fn add_pairs(row: &mut [f32], centre: &[f32], right: &[f32], left: &[f32]
         // the stores inside `row`.
         unsafe {
             let even = _mm512_maskz_loadu_ps(m, centre.as_ptr().add(i));
-            let odd = _mm512_add_ps(_mm512_maskz_loadu_ps(m, right.as_ptr().add(i)), _mm512_maskz_loadu_ps(m_left, left.as_ptr().add(i + 1)));
+            let odd =
+                _mm512_add_ps(_mm512_maskz_loadu_ps(m, right.as_ptr().add(i)), _mm512_maskz_loadu_ps(m_left, left.as_ptr().add(i + 1)));
             let at = 2 * i;
             for (k, idx) in [lo, hi].into_iter().enumerate() {
                 let start = at + 16 * k;
