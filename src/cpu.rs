@@ -335,17 +335,19 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
 /// weight bytes each core streams through the 128- and 256-channel levels at the cost of meeting
 /// about 24 times a step, and of reading half of each of their inputs from the other core; with
 /// more rows the arithmetic outweighs the stream, and f16 weights halve the stream already.
-/// Measured in session 7 (paper preset, 100 steps, ms per step, row split vs team, alternating
-/// prediction by prediction on one predictor, medians of 8–10): f32 K = 4 0.340 vs 0.290,
-/// K = 5 0.373 vs 0.320, K = 6 0.429 vs 0.365, K = 8 0.515 vs 0.471, K = 10 0.549 vs 0.542,
-/// K = 20 0.826 vs 0.923; f16 K = 3 0.197 vs 0.193, K = 4 0.214 vs 0.229, K = 5 0.257 vs 0.274.
-/// (Sessions 4–6 split every op by channels, with 36 meetings a step: the team paid only up to
-/// K = 3 in f32 and K = 2 in f16, and took 0.226 / 0.266 ms at K = 2 / 3 where this one takes
-/// 0.196 / 0.230.)
+/// Measured in ms per step (paper and compact share the U-Net; 100 steps, row split vs team,
+/// alternating prediction by prediction on one predictor, medians). Session 7, the host at its
+/// full FMA peak (490 GFLOP/s): f32 K = 4 0.340 vs 0.290, K = 5 0.373 vs 0.320, K = 8 0.515 vs
+/// 0.471; f16 K = 3 0.197 vs 0.193. Session 8, the same kind of host at half its peak (261
+/// GFLOP/s measured, 2–7 % steal): f32 K = 3 0.459–0.480 vs 0.387–0.465, K = 4 0.485–0.521 vs
+/// 0.485–0.629, K = 5 0.504–0.580 vs 0.533–0.729 with up to twice the p90, K = 6 0.567–0.568 vs
+/// 0.653–0.830; f16 K = 2 0.260–0.289 vs 0.271–0.278, K = 3 0.350–0.356 vs 0.372–0.384. A
+/// spinning team loses whenever either core is slow or taken away, so the threshold is where it
+/// won on both hosts.
 pub fn team_max_rows(weights: Precision) -> usize {
     match weights {
-        Precision::F32 => 8,
-        Precision::F16 => 3,
+        Precision::F32 => 3,
+        Precision::F16 => 2,
     }
 }
 

@@ -27,13 +27,13 @@ fn team_row_split_and_one_core_compute_the_same_rows() {
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     for weights in [Precision::F32, Precision::F16] {
         let max = team_max_rows(weights);
-        assert!(max >= 3, "{weights}: the team sizes below are meant to be team sizes");
+        assert!(max >= 2, "{weights}: the team sizes below are meant to be team sizes");
         let rows = predict(&two, max + 1, weights);
         let alone = predict(&one, max + 1, weights);
-        // The team with one row (member 1 has no rows of its own), an odd split (2 + 1) and its
-        // largest size; then the row split, one row above it.
+        // The team with one row (member 1 has no rows of its own), two, and its largest size (with
+        // f32 weights an odd split, 2 + 1); then the row split, one row above it.
         let mut pairs = Vec::new();
-        for k in [1, 3, max] {
+        for k in std::collections::BTreeSet::from([1, 2, max]) {
             let team = predict(&two, k, weights);
             let per = team.sample_norm.len();
             assert_eq!(per, k * 8 * 2);
