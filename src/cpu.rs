@@ -55,7 +55,8 @@ enum Slot<'a> {
 }
 
 // SAFETY: the references are Send; a `Raw` pointer is shared by the two members of a denoising
-// team, whose accesses the team's barrier orders ([`denoise_team`]).
+// team, which write disjoint parts of it (their output channels, or their own rows) and whose
+// reads of the other's part the team's barrier orders after its writes ([`denoise_team`]).
 unsafe impl Send for Slot<'_> {}
 
 struct Bufs<'a> {
@@ -82,8 +83,10 @@ impl<'a> Bufs<'a> {
             // SAFETY: the placement keeps `offset..offset + len` inside the arena, and apart from
             // the output of the op now reading it (the op's inputs and output are alive together).
             &Slot::Arena(at, len) => unsafe { std::slice::from_raw_parts(self.arena.add(at), len) },
-            // SAFETY: a team member reads a buffer only while no op writes it (ops are separated
-            // by the team's barrier, and within an op the members write only its output).
+            // SAFETY: a team member reads the other member's part of a buffer only in an op
+            // shared by channels, with a barrier between it and the ops that write that part;
+            // in an op shared by rows its views hold only its own rows (and the fixed buffers,
+            // which no step op writes: `CpuBackend::with_options` asserts it).
             &Slot::Raw(ptr, len) => unsafe { std::slice::from_raw_parts(ptr, len) },
         }
     }
@@ -99,7 +102,10 @@ impl<'a> Bufs<'a> {
             }
             Slot::Raw(ptr, len) => {
                 self.slots[id] = Slot::Raw(ptr, len);
-                // SAFETY: only member 0 takes a whole output, for an op member 1 sits out.
+                // SAFETY: only an op shared by rows takes its output, through the member's own
+                // rows' view, which the other member does not touch. (An op that read its own
+                // output would alias here; the row split's `Taken` rejects such a plan, and
+                // tests/cpu_denoise_split.rs runs both.)
                 unsafe { std::slice::from_raw_parts_mut(ptr, len) }
             }
             _ => unreachable!("buffer {id} is not writable in this part (the plan writes a shared buffer)"),
@@ -333,7 +339,7 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
 /// convolutions split by output channels, everything else by rows); above it, rows split between
 /// the cores (each part runs every op on its rows, no synchronisation). The team halves the
 /// weight bytes each core streams through the 128- and 256-channel levels at the cost of meeting
-/// about 24 times a step, and of reading half of each of their inputs from the other core; with
+/// 21 times a step, and of reading half of each of their inputs from the other core; with
 /// more rows the arithmetic outweighs the stream, and f16 weights halve the stream already.
 /// Measured in ms per step (paper and compact share the U-Net; 100 steps, row split vs team,
 /// alternating prediction by prediction on one predictor, medians). Session 7, the host at its
@@ -342,8 +348,8 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
 /// GFLOP/s measured, 2–7 % steal): f32 K = 3 0.459–0.480 vs 0.387–0.465, K = 4 0.485–0.521 vs
 /// 0.485–0.629, K = 5 0.504–0.580 vs 0.533–0.729 with up to twice the p90, K = 6 0.567–0.568 vs
 /// 0.653–0.830; f16 K = 2 0.260–0.289 vs 0.271–0.278, K = 3 0.350–0.356 vs 0.372–0.384. A
-/// spinning team loses whenever either core is slow or taken away, so the threshold is where it
-/// won on both hosts.
+/// spinning team loses whenever either core is slow or taken away, so the threshold is the
+/// largest K at which it lost on neither host.
 pub fn team_max_rows(weights: Precision) -> usize {
     match weights {
         Precision::F32 => 3,
@@ -361,10 +367,11 @@ enum Share {
 }
 
 /// Convolutions with at least this many weights are heavy: those of the U-Net's 128- and
-/// 256-channel levels (a 128→128 k3 conv has 128 · 128 · 3), 70 % of the paper U-Net's weight
-/// bytes. Measured at K = 1, 2 and 5 against spans from the 64-channel level on (slower: their
-/// inputs cross cores for little weight) and from the 256-channel level only (slower at K = 1–2,
-/// the same at K = 5).
+/// 256-channel levels (a 128→128 k3 conv has 128 · 128 · 3) and the up path's 256→64 conv that
+/// leaves them (64 · 256 · 3, as many): 19 convolutions with 92 % of the weights a step streams.
+/// Measured at K = 1, 2 and 5 against spans from the 64-channel level on (slower: their inputs
+/// cross cores for little weight) and from the 256-channel level only (slower at K = 1–2, the
+/// same at K = 5).
 const HEAVY_WEIGHTS: usize = 128 * 128 * 3;
 
 /// Per op of the step, how the team shares it: by channels, every convolution from the first to
@@ -731,5 +738,46 @@ impl Backend for CpuBackend {
             times: StageTimes { encoder_s, denoise_s: total_s - encoder_s, total_s, gpu: None },
             dispatches: None,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::weights::WeightSource;
+    use crate::{model, ModelConfig};
+
+    /// The team shares by channels one stretch of the step that starts and ends at a heavy
+    /// convolution and holds every heavy one; nothing outside it. (The split test compares the
+    /// team's numbers with one core's, which would hold as well for a team sharing nothing.)
+    #[test]
+    fn the_team_shares_the_heavy_convolutions_by_channels() {
+        let plan = model::build(&ModelConfig::preset("compact").unwrap(), &WeightSource::init(0)).unwrap();
+        let shares = team_shares(&plan);
+        let weights = |op: &Op| match op {
+            Op::Conv1d(c) => Some(plan.params[c.weight].data.len()),
+            Op::ConvTranspose1d(c) => Some(plan.params[c.weight].data.len()),
+            _ => None,
+        };
+        let heavy: Vec<usize> = (0..plan.step.len()).filter(|&i| weights(&plan.step[i]).is_some_and(|w| w >= HEAVY_WEIGHTS)).collect();
+        let channels: Vec<usize> = (0..plan.step.len()).filter(|&i| shares[i] == Share::Channels).collect();
+        assert!(heavy.len() >= 8, "only {} heavy convolutions", heavy.len());
+        let (first, last) = (heavy[0], *heavy.last().unwrap());
+        assert_eq!(channels, (first..=last).filter(|&i| weights(&plan.step[i]).is_some()).collect::<Vec<_>>());
+        let bytes = |ids: &[usize]| ids.iter().map(|&i| weights(&plan.step[i]).unwrap()).sum::<usize>();
+        let all: Vec<usize> = (0..plan.step.len()).filter(|&i| weights(&plan.step[i]).is_some()).collect();
+        let share = bytes(&channels) as f64 / bytes(&all) as f64;
+        println!("{} of {} step ops shared by channels, {:.0} % of the weights", channels.len(), plan.step.len(), share * 100.0);
+        assert!(share > 0.9, "the channel split covers only {:.0} % of the weights (the docs say 93 %)", share * 100.0);
+        // A team member's output view is the buffer itself (`Bufs::take` on `Slot::Raw`): no step
+        // op may read its own output through another view. (The DDPM update works on the sample
+        // in place, through the output view alone.)
+        for op in &plan.step {
+            let reads = match op {
+                Op::DdpmStep(d) => vec![d.eps],
+                _ => plan.reads(op),
+            };
+            assert!(!reads.contains(&op.output()), "{} reads its own output", op.kind());
+        }
     }
 }
