@@ -104,8 +104,7 @@ impl<'a> Bufs<'a> {
                 self.slots[id] = Slot::Raw(ptr, len);
                 // SAFETY: only an op shared by rows takes its output, through the member's own
                 // rows' view, which the other member does not touch. (An op that read its own
-                // output would alias here; the row split's `Taken` rejects such a plan, and
-                // tests/cpu_denoise_split.rs runs both.)
+                // output would alias here: the unit test below checks that no step op does.)
                 unsafe { std::slice::from_raw_parts_mut(ptr, len) }
             }
             _ => unreachable!("buffer {id} is not writable in this part (the plan writes a shared buffer)"),
