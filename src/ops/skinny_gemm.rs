@@ -11,18 +11,22 @@
 //! The weights are the big operand (up to 1 MB per op, ≈ 9 MB per denoiser step) and the
 //! columns few, so the weights are packed once at load in blocks of 32 output channels
 //! (`[m/32][k][32]`, zero-padded), one contiguous stream per block. The AVX-512 kernel keeps 32
-//! channels (2 registers) × up to 12 columns in accumulators over the whole reduction (at
-//! K = 5 the 256-channel ops' 10 columns in one pass, so each weight is read once from L3),
+//! channels (2 registers) × up to 12 columns in accumulators over the whole reduction,
 //! broadcasting one input float per column and reduction step, and re-reads a block
-//! (≤ 200 KB, L2-resident) once per further 12 columns; with at most 6 columns per pass it takes
+//! (≤ 200 KB, L2-resident) once per further pass of columns; a call on at most 6 columns takes
 //! two blocks at once (64 channels, 4 registers per column: each broadcast feeds four FMAs and
 //! two weight streams run side by side). Without AVX-512 a portable loop over the same layout
 //! runs.
 //!
-//! A convolution's column whose taps fall partly on zero padding skips them ([`Taps`]): the
-//! reduction is cut at the tap boundaries, and each part runs on just the columns that read it
-//! (summed into the outputs after the first), so at the U-Net's T = 2 a k = 3 convolution does
-//! two thirds of its products and each weight is still read once.
+//! A convolution's column whose taps fall partly on zero padding skips them ([`Taps`]), so at
+//! the U-Net's T = 2 a k = 3 convolution does two thirds of its products. Columns that read the
+//! same taps form a class (at T = 2: the first and the second time step of every row). When
+//! every class has at least [`MIN_CLASS_COLS`] columns, each pass holds one class and reduces
+//! its taps in one call; else a pass holds columns in order, its reduction is cut at the tap
+//! boundaries and each part runs on just the columns that read it, so each weight is read once
+//! per pass, but on fewer columns per call. Either way a column's sum is one chain in the same
+//! order (its taps of `a`, then of `b`), so the team, the row split and one core agree to the
+//! bit.
 //!
 //! The packed weights are f32, or, as an option ([`Precision::F16`]), IEEE half floats that the
 //! kernel widens to f32 as it loads them: the products and sums stay f32, only the weights are
@@ -205,7 +209,7 @@ pub struct Taps<F> {
     pub valid: F,
 }
 
-/// Most parts [`Taps`] may cut the runs into (the cuts are a 128-bit set).
+/// Most parts [`Taps`] may cut the runs into (the cuts of a pass are a 128-bit set).
 pub const MAX_TAPS: usize = 127;
 
 /// Every part of every run read.
@@ -293,10 +297,10 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
     let ch_end = m.min(blocks.end * BLOCK);
     let within = |start: usize, len: usize, end: usize| start.checked_add(len).is_some_and(|e| e <= end);
     assert!(taps.count <= MAX_TAPS, "skinny gemm: {} parts per run (at most {MAX_TAPS})", taps.count);
-    // Where the columns' valid intervals start and end: the reduction is cut there for every
-    // pass alike, so that a column's partial sums come in the same order whichever columns
-    // share its pass (the team, the row split and one core then agree to the bit).
+    // Where the columns' valid intervals start and end (a pass whose columns read different
+    // parts is cut there), and the columns' classes: the parts they read.
     let mut cuts = 0u128;
+    let mut classes = Classes::default();
     for j in 0..n {
         assert!(
             within(a.start(j), a.len, a.x.len()) && within(b.start(j), b.len, b.x.len()),
@@ -306,6 +310,7 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
         let v = (taps.valid)(j);
         assert!(v.start <= v.end && v.end <= taps.count, "skinny gemm: column {j}'s valid parts {v:?} are not among {}", taps.count);
         cuts |= (1 << v.start) | (1 << v.end);
+        classes.add(v);
     }
     let segments = || {
         let mut rest = cuts & cuts.wrapping_sub(1);
@@ -326,84 +331,111 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
         taps.count
     );
     let (pa, pb) = (a.len / taps.count, b.len / taps.count);
-    // Columns per pass, balanced: 10 = one pass of 10 rather than 6 + 4.
-    let step = if n == 0 { 1 } else { n.div_ceil(n.div_ceil(MAX_COLS)) };
-    let passes = n.div_ceil(step);
+    let by_class = classes.len > 1 && !classes.overflow && classes.counts[..classes.len].iter().all(|&c| c >= MIN_CLASS_COLS);
+    let mut passes = Passes::new(n, a, b, taps, &out, by_class.then_some(&classes));
     // What a pass needs of its columns is the same for every block: looked up once per call
-    // (the callers' offset functions divide by T), for the first `CACHED_PASSES` passes.
-    let pass = |pi: usize| {
-        let (j0, cols) = (pi * step, step.min(n - pi * step));
-        let col = |c: usize| j0 + c.min(cols - 1);
-        Pass {
-            cols,
-            xa: std::array::from_fn(|c| a.x.as_ptr().wrapping_add(a.start(col(c)))),
-            xb: std::array::from_fn(|c| b.x.as_ptr().wrapping_add(b.start(col(c)))),
-            out: std::array::from_fn(|c| out(col(c))),
-            valid: std::array::from_fn(|c| if c < cols { (taps.valid)(j0 + c) } else { 0..0 }),
-        }
-    };
-    let cached: [Pass; CACHED_PASSES] = std::array::from_fn(|pi| if pi < passes { pass(pi) } else { Pass::EMPTY });
-    // With few columns, two blocks at a time: each broadcast input then feeds four FMAs.
-    // (In one process, K = 5, 100 steps, ms per step: f32 0.480 → 0.435 and 0.522 → 0.456, the
-    // two blocks' weights streaming side by side; f16 0.326 / 0.327 and 0.333 / 0.322.)
-    // Pairs on passes of at most 6 whatever the columns (two passes of 5 for 10): no gain, f32
-    // K = 4 and 5, row split or team.
-    let pairs = kernel == Kernel::Avx512 && step <= MAX_COLS_PAIR;
+    // (the callers' offset functions divide by T) for the first `CACHED_PASSES` passes.
+    let mut cached: [Pass; CACHED_PASSES] = [const { Pass::EMPTY }; CACHED_PASSES];
+    let mut n_cached = 0;
+    while n_cached < CACHED_PASSES {
+        let Some(p) = passes.next() else { break };
+        cached[n_cached] = p;
+        n_cached += 1;
+    }
     let mut blk = blocks.start;
     while blk < blocks.end {
-        let nb = if pairs && blk + 1 < blocks.end { 2 } else { 1 };
+        // Blocks go in twos: a call on few columns (at most `MAX_COLS_PAIR`) runs on both at
+        // once, so that each broadcast input feeds four FMAs; a call on more runs on one block,
+        // then on the other.
+        let nb = if blk + 1 < blocks.end { 2 } else { 1 };
         let wb = &w[blk * kk * BLOCK..][..nb * kk * BLOCK];
         let lanes = (m - blk * BLOCK).min(nb * BLOCK);
-        for pi in 0..passes {
-            let uncached;
-            let p = match cached.get(pi) {
-                Some(p) => p,
-                None => {
-                    uncached = pass(pi);
-                    &uncached
-                }
+        let call = |tile: &mut Tile<E>, cols: usize| {
+            let calls = if kernel == Kernel::Avx512 && nb == 2 && cols <= MAX_COLS_PAIR {
+                tile.second = Some(kk * BLOCK);
+                1
+            } else {
+                tile.lanes = lanes.min(BLOCK);
+                nb
             };
-            let (cols, valid) = (p.cols, &p.valid);
-            let ys: [*mut f32; MAX_COLS] = std::array::from_fn(|c| y.wrapping_add(p.out[c] + blk * BLOCK));
-            // One part, which every column reads (the common case): the sums are stored; else
-            // the outputs are zeroed and each part, run on the columns that read it, adds to them.
-            let whole = cuts.count_ones() == 2 && valid[..cols].iter().all(|v| !v.is_empty());
-            if !whole {
-                for &yc in &ys[..cols] {
-                    // SAFETY: the column's `lanes` outputs of this block, bounds-checked above.
-                    unsafe { std::ptr::write_bytes(yc, 0, lanes) };
+            for i in 0..calls {
+                if i == 1 {
+                    // The second block: its weights, `kk · 32` on, and its 32 channels.
+                    tile.wa = tile.wa.wrapping_add(kk * BLOCK);
+                    tile.wb = tile.wb.wrapping_add(kk * BLOCK);
+                    tile.y = tile.y.map(|y| y.wrapping_add(BLOCK));
+                    tile.lanes = lanes - BLOCK;
                 }
-            }
-            for (q0, q1) in segments() {
-                let mut tile = Tile {
-                    wa: wb[q0 * pa * BLOCK..].as_ptr(),
-                    wb: wb[(a.len + q0 * pb) * BLOCK..].as_ptr(),
-                    ka: (q1 - q0) * pa,
-                    kb: (q1 - q0) * pb,
-                    xa: [std::ptr::null(); MAX_COLS],
-                    xb: [std::ptr::null(); MAX_COLS],
-                    y: [std::ptr::null_mut(); MAX_COLS],
-                    lanes,
-                    add: !whole,
-                    second: (nb == 2).then_some(kk * BLOCK),
-                };
-                let mut active = 0;
-                for c in (0..cols).filter(|&c| valid[c].start <= q0 && q1 <= valid[c].end) {
-                    (tile.xa[active], tile.xb[active], tile.y[active]) =
-                        (p.xa[c].wrapping_add(q0 * pa), p.xb[c].wrapping_add(q0 * pb), ys[c]);
-                    active += 1;
-                }
-                if active == 0 {
-                    continue;
-                }
-                // SAFETY: the first `active` pointers of each array are columns of the pass at
-                // part `q0`, which they read up to part `q1`: inside their runs and outputs,
-                // bounds-checked above; `wb` holds the block's (or pair's) `nb · kk · 32` weights.
+                // SAFETY: the first `cols` pointers of each array are columns of the pass at
+                // the parts the tile reduces: inside their runs and outputs, bounds-checked
+                // above; the tile's weights are those parts of one of the `nb` blocks in `wb`
+                // (or of both).
                 unsafe {
                     match kernel {
                         #[cfg(target_arch = "x86_64")]
-                        Kernel::Avx512 => avx512::tile(&tile, active),
-                        _ => tile_portable(&tile, active),
+                        Kernel::Avx512 => avx512::tile(tile, cols),
+                        _ => tile_portable(tile, cols),
+                    }
+                }
+            }
+        };
+        let mut uncached = passes.clone();
+        for i in 0.. {
+            let owned;
+            let p = match cached[..n_cached].get(i) {
+                Some(p) => p,
+                None => match uncached.next() {
+                    Some(p) => {
+                        owned = p;
+                        &owned
+                    }
+                    None => break,
+                },
+            };
+            let (cols, valid) = (p.cols, &p.valid);
+            let ys: [*mut f32; MAX_COLS] = std::array::from_fn(|c| y.wrapping_add(p.out[c] + blk * BLOCK));
+            let tile = |wa: *const E, ka: usize, wb: *const E, kb: usize, accumulate: bool| Tile {
+                wa,
+                wb,
+                ka,
+                kb,
+                xa: [std::ptr::null(); MAX_COLS],
+                xb: [std::ptr::null(); MAX_COLS],
+                y: ys,
+                lanes,
+                accumulate,
+                second: None,
+            };
+            if valid[1..cols].iter().all(|v| *v == valid[0]) {
+                // Every column reads the same parts `q0..q1`: one call reduces them, of `a`,
+                // then of `b`.
+                let (q0, q1) = (valid[0].start, valid[0].end);
+                let mut t =
+                    tile(wb[q0 * pa * BLOCK..].as_ptr(), (q1 - q0) * pa, wb[(a.len + q0 * pb) * BLOCK..].as_ptr(), (q1 - q0) * pb, false);
+                (t.xa, t.xb) = (p.xa.map(|x| x.wrapping_add(q0 * pa)), p.xb.map(|x| x.wrapping_add(q0 * pb)));
+                call(&mut t, cols);
+                continue;
+            }
+            // Columns that read different parts: the outputs are zeroed, and each segment of
+            // `a`, then of `b`, runs on the columns that read it, the sums going on from the
+            // outputs, so that a column's sum comes in the same order as in a pass of its class.
+            for &yc in &ys[..cols] {
+                // SAFETY: the column's `lanes` outputs of these blocks, bounds-checked above.
+                unsafe { std::ptr::write_bytes(yc, 0, lanes) };
+            }
+            for (part, first, x) in [(pa, 0, &p.xa), (pb, a.len, &p.xb)] {
+                if part == 0 {
+                    continue;
+                }
+                for (q0, q1) in segments() {
+                    let mut t = tile(wb[(first + q0 * part) * BLOCK..].as_ptr(), (q1 - q0) * part, std::ptr::null(), 0, true);
+                    let mut active = 0;
+                    for c in (0..cols).filter(|&c| valid[c].start <= q0 && q1 <= valid[c].end) {
+                        (t.xa[active], t.y[active]) = (x[c].wrapping_add(q0 * part), ys[c]);
+                        active += 1;
+                    }
+                    if active > 0 {
+                        call(&mut t, active);
                     }
                 }
             }
@@ -415,8 +447,132 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
 /// Most columns of a call on two blocks (4 accumulators each).
 const MAX_COLS_PAIR: usize = 6;
 
+/// The fewest columns every class must have for [`gemm_columns`] to pass the columns class by
+/// class. A pass of one class reads the taps it shares with another class again (from L2),
+/// but runs each call on all its columns: at T = 2 and K = 5 (two classes of 5) a call on 5
+/// columns and two blocks instead of calls on 5, 10 and 5 columns of one block each. Measured
+/// in session 9 on a host at half its FMA peak (compact, 100 steps, ms per step, medians, the
+/// old and new binaries alternating, f32): the team at K = 5 0.57–0.64 → 0.56–0.59 (5–10 %
+/// faster in each pair of runs), the row split at K = 20 1.74–1.88 → 1.58–1.69; with classes of
+/// 1–3 columns passed by class too, the team at K = 1 went 0.28–0.34 → 0.32–0.43 and the row
+/// split at K = 5 (halves of 3 and 2 rows) 0.61–0.65 → 0.64–0.69.
+pub const MIN_CLASS_COLS: usize = 4;
+
 /// Passes whose columns [`gemm_columns`] looks up once per call rather than once per block.
 const CACHED_PASSES: usize = 8;
+
+/// Most classes [`gemm_columns`] tells apart.
+const MAX_CLASSES: usize = 8;
+
+/// The distinct parts the columns of a call read (their classes), in order of first column,
+/// and how many columns read each.
+#[derive(Default)]
+struct Classes {
+    parts: [Range<usize>; MAX_CLASSES],
+    counts: [usize; MAX_CLASSES],
+    len: usize,
+    /// More than [`MAX_CLASSES`]: the columns are then passed in order.
+    overflow: bool,
+}
+
+impl Classes {
+    fn add(&mut self, v: Range<usize>) {
+        match self.parts[..self.len].iter().position(|p| *p == v) {
+            Some(i) => self.counts[i] += 1,
+            None if self.len < MAX_CLASSES => {
+                (self.parts[self.len], self.counts[self.len]) = (v, 1);
+                self.len += 1;
+            }
+            None => self.overflow = true,
+        }
+    }
+}
+
+/// The passes of a [`gemm_columns`] call, in order: with `classes`, class by class (each class's
+/// columns in order, at most [`MAX_COLS_PAIR`] at a time if they fit, else balanced passes of
+/// at most [`MAX_COLS`]), so that every pass's columns read the same parts; without, in column
+/// order, balanced passes of at most [`MAX_COLS`] (10 = one pass of 10 rather than 6 + 4).
+struct Passes<'r, FA, FB, FT, FY> {
+    n: usize,
+    a: &'r Runs<'r, FA>,
+    b: &'r Runs<'r, FB>,
+    taps: &'r Taps<FT>,
+    out: &'r FY,
+    classes: Option<&'r Classes>,
+    /// The class being passed (with `classes`).
+    class: usize,
+    /// Its columns (or, without classes, all columns) not yet passed, and the pass width.
+    left: usize,
+    width: usize,
+    /// The next column to look at.
+    j: usize,
+}
+
+impl<FA, FB, FT, FY> Clone for Passes<'_, FA, FB, FT, FY> {
+    fn clone(&self) -> Self {
+        Passes { ..*self }
+    }
+}
+
+/// `count` columns in passes of at most `most`, as equal as they come (1 for none).
+fn balanced(count: usize, most: usize) -> usize {
+    count.div_ceil(count.div_ceil(most).max(1)).max(1)
+}
+
+impl<'r, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FT: Fn(usize) -> Range<usize>, FY: Fn(usize) -> usize> Passes<'r, FA, FB, FT, FY> {
+    fn new(n: usize, a: &'r Runs<'r, FA>, b: &'r Runs<'r, FB>, taps: &'r Taps<FT>, out: &'r FY, classes: Option<&'r Classes>) -> Self {
+        let mut passes = Passes { n, a, b, taps, out, classes, class: 0, left: 0, width: 0, j: 0 };
+        passes.start(0);
+        passes
+    }
+
+    /// Passes class `class` next (without classes: all columns).
+    fn start(&mut self, class: usize) {
+        let (count, most) = match self.classes {
+            None => (self.n, MAX_COLS),
+            Some(c) if c.counts[class] <= MAX_COLS_PAIR => (c.counts[class], MAX_COLS_PAIR),
+            Some(c) => (c.counts[class], MAX_COLS),
+        };
+        (self.class, self.left, self.width, self.j) = (class, count, balanced(count, most), 0);
+    }
+}
+
+impl<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FT: Fn(usize) -> Range<usize>, FY: Fn(usize) -> usize> Iterator
+    for Passes<'_, FA, FB, FT, FY>
+{
+    type Item = Pass;
+
+    fn next(&mut self) -> Option<Pass> {
+        if self.left == 0 {
+            let next = self.class + 1;
+            if self.classes.is_none_or(|c| next >= c.len) {
+                return None;
+            }
+            self.start(next);
+        }
+        // The parts every column of the pass reads, when it passes a class.
+        let class = self.classes.map(|c| &c.parts[self.class]);
+        let mut pass = Pass { cols: self.width.min(self.left), ..Pass::EMPTY };
+        let mut c = 0;
+        while c < pass.cols {
+            let j = self.j;
+            self.j += 1;
+            let v = (self.taps.valid)(j);
+            if class.is_none_or(|class| *class == v) {
+                pass.xa[c] = self.a.x.as_ptr().wrapping_add(self.a.start(j));
+                pass.xb[c] = self.b.x.as_ptr().wrapping_add(self.b.start(j));
+                (pass.out[c], pass.valid[c]) = ((self.out)(j), v);
+                c += 1;
+            }
+        }
+        for c in pass.cols..MAX_COLS {
+            (pass.xa[c], pass.xb[c], pass.out[c], pass.valid[c]) =
+                (pass.xa[c - 1], pass.xb[c - 1], pass.out[c - 1], pass.valid[c - 1].clone());
+        }
+        self.left -= pass.cols;
+        Some(pass)
+    }
+}
 
 /// One column pass: up to [`MAX_COLS`] columns' input runs, output offsets (of block 0) and
 /// valid parts; entries past `cols` repeat the last column (the kernel does not read them).
@@ -450,8 +606,8 @@ struct Tile<E> {
     y: [*mut f32; MAX_COLS],
     /// Channels of the block that exist (≤ 32); the rest are computed on zero weights, not stored.
     lanes: usize,
-    /// Whether the sums are added to the outputs rather than stored.
-    add: bool,
+    /// Whether the sums go on from the outputs (a column's sum so far) rather than from zero.
+    accumulate: bool,
     /// A second block (channels 32–63 of `lanes`), this many weights after the first (its
     /// `wa` and `wb` as far after theirs); only the AVX-512 kernel takes one.
     second: Option<usize>,
@@ -464,7 +620,12 @@ struct Tile<E> {
 unsafe fn tile_portable<E: Weight>(t: &Tile<E>, cols: usize) {
     assert!(t.second.is_none(), "skinny gemm: the portable kernel runs one block");
     for c in 0..cols {
+        // SAFETY: the column's outputs are in bounds for the block's `lanes` channels.
+        let y = unsafe { std::slice::from_raw_parts_mut(t.y[c], t.lanes) };
         let mut acc = [0f32; BLOCK];
+        if t.accumulate {
+            acc[..t.lanes].copy_from_slice(y);
+        }
         for (x, len, w) in [(t.xa[c], t.ka, t.wa), (t.xb[c], t.kb, t.wb)] {
             for p in 0..len {
                 // SAFETY: p < the run's length (the caller's bounds), and row p of its weights.
@@ -472,13 +633,7 @@ unsafe fn tile_portable<E: Weight>(t: &Tile<E>, cols: usize) {
                 acc.iter_mut().zip(row).for_each(|(a, &w)| *a += w.to_f32() * v);
             }
         }
-        // SAFETY: the column's outputs are in bounds for the block's `lanes` channels.
-        let y = unsafe { std::slice::from_raw_parts_mut(t.y[c], t.lanes) };
-        if t.add {
-            y.iter_mut().zip(&acc).for_each(|(y, a)| *y += a);
-        } else {
-            y.copy_from_slice(&acc[..t.lanes]);
-        }
+        y.copy_from_slice(&acc[..t.lanes]);
     }
 }
 
@@ -555,7 +710,8 @@ mod avx512 {
     /// second one `stride` weights after it) in `R · NJ` accumulators.
     #[target_feature(enable = "avx512f")]
     unsafe fn cols_n<const NJ: usize, const R: usize, E: Weight>(t: &Tile<E>, stride: usize) {
-        let mut acc = [[_mm512_setzero_ps(); R]; NJ];
+        // SAFETY: the column's `lanes` outputs are readable (the contract).
+        let mut acc = if t.accumulate { unsafe { load::<NJ, R>(t) } } else { [[_mm512_setzero_ps(); R]; NJ] };
         let xa: [*const f32; NJ] = std::array::from_fn(|c| t.xa[c]);
         let xb: [*const f32; NJ] = std::array::from_fn(|c| t.xb[c]);
         for (x, len, w) in [(&xa, t.ka, t.wa), (&xb, t.kb, t.wb)] {
@@ -583,33 +739,46 @@ mod avx512 {
             }
         }
         // SAFETY: the column's `lanes` (≤ 16 · R) outputs are readable and writable.
-        unsafe { store::<NJ, R>(t, &mut acc) };
+        unsafe { store::<NJ, R>(t, acc) };
     }
 
-    /// Stores (or, with `t.add`, adds) the `NJ` columns' `R` registers of sums to their first
-    /// `t.lanes` outputs.
-    ///
-    /// # Safety
-    /// AVX-512F must be present and each column's `lanes` outputs readable and writable.
+    /// The masks of a column's `R` registers: its first `lanes` outputs.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn store<const NJ: usize, const R: usize>(t: &Tile<impl Weight>, acc: &mut [[__m512; R]; NJ]) {
-        let masks: [__mmask16; R] = std::array::from_fn(|i| match t.lanes.saturating_sub(i * L) {
+    fn masks<const R: usize>(lanes: usize) -> [__mmask16; R] {
+        std::array::from_fn(|i| match lanes.saturating_sub(i * L) {
             n if n >= L => 0xFFFF,
             n => ((1u32 << n) - 1) as __mmask16,
-        });
-        for (a, &y) in acc.iter_mut().zip(&t.y) {
-            for (a, (i, &m)) in a.iter_mut().zip(masks.iter().enumerate()) {
-                // (`wrapping_add`: past `lanes` this address may lie past the output; masked
-                // lanes are not touched.)
-                let y = y.wrapping_add(i * L);
-                // SAFETY: the lanes `m` selects are among the column's `lanes` outputs.
-                unsafe {
-                    if t.add {
-                        *a = _mm512_add_ps(*a, _mm512_maskz_loadu_ps(m, y));
-                    }
-                    _mm512_mask_storeu_ps(y, m, *a);
-                }
+        })
+    }
+
+    /// The `NJ` columns' outputs as sums to go on from (zero past `t.lanes`).
+    ///
+    /// # Safety
+    /// AVX-512F must be present and each column's `lanes` outputs readable.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn load<const NJ: usize, const R: usize>(t: &Tile<impl Weight>) -> [[__m512; R]; NJ] {
+        let masks = masks::<R>(t.lanes);
+        // SAFETY: the lanes each mask selects are among the column's `lanes` outputs (past them
+        // the address may lie past the output: `wrapping_add`, and masked lanes are not read).
+        std::array::from_fn(|c| std::array::from_fn(|i| unsafe { _mm512_maskz_loadu_ps(masks[i], t.y[c].wrapping_add(i * L)) }))
+    }
+
+    /// Stores the `NJ` columns' `R` registers of sums to their first `t.lanes` outputs.
+    ///
+    /// # Safety
+    /// AVX-512F must be present and each column's `lanes` outputs writable.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn store<const NJ: usize, const R: usize>(t: &Tile<impl Weight>, acc: [[__m512; R]; NJ]) {
+        let masks = masks::<R>(t.lanes);
+        for (a, &y) in acc.iter().zip(&t.y) {
+            for (&a, (i, &m)) in a.iter().zip(masks.iter().enumerate()) {
+                // SAFETY: the lanes `m` selects are among the column's `lanes` outputs (past them
+                // the address may lie past the output: `wrapping_add`, and masked lanes are not
+                // touched).
+                unsafe { _mm512_mask_storeu_ps(y.wrapping_add(i * L), m, a) };
             }
         }
     }
@@ -699,6 +868,50 @@ mod tests {
         }
     }
 
+    /// A column's sum is the same to the bit whichever columns share its calls: passed by class
+    /// (all 14 columns, three classes of at least `MIN_CLASS_COLS`), in order with the reduction
+    /// cut at the taps (the first 5, of all three classes), or alone; for both kernels and both
+    /// weight types, with a second run.
+    #[test]
+    fn a_columns_sum_is_the_same_whichever_columns_share_its_calls() {
+        let (m, count, pa, pb) = (96, 3, 8, 4);
+        let (ka, kb) = (count * pa, count * pb);
+        let n = 14;
+        // Classes as a k = 3 convolution's at T = 2 and 3: the first time step, inner ones, the last.
+        let valid = |j: usize| match j % 3 {
+            0 => 1..3,
+            1 => 0..3,
+            _ => 0..2,
+        };
+        assert!((0..3).all(|c| (0..n).filter(|j| j % 3 == c).count() >= MIN_CLASS_COLS));
+        let w: Vec<f32> = (0..m * (ka + kb)).map(|i| ((i * 37 % 101) as f32 - 50.0) / 47.0).collect();
+        let a: Vec<f32> = (0..n * ka).map(|i| ((i * 53 % 97) as f32 - 48.0) / 41.0).collect();
+        let b: Vec<f32> = (0..n * kb).map(|i| ((i * 29 % 89) as f32 - 44.0) / 43.0).collect();
+        let packed = PackedBuf::new(pack_blocked(&w, m, ka + kb, BLOCK), Precision::F32);
+        let halves = PackedBuf::new(pack_blocked(&w, m, ka + kb, BLOCK), Precision::F16);
+        for (kernel, (w, name)) in kernels().flat_map(|k| [(k, (packed.as_packed(), "f32")), (k, (halves.as_packed(), "f16"))]) {
+            // Columns `cols` in one call: their outputs.
+            let run = |cols: Range<usize>| {
+                let j0 = cols.start;
+                let (ra, rb) = (Runs { x: &a, len: ka, at: |j| (j0 + j) * ka }, Runs { x: &b, len: kb, at: |j| (j0 + j) * kb });
+                let taps = Taps { count, valid: |j| valid(j0 + j) };
+                let mut y = vec![f32::NAN; cols.len() * m];
+                // SAFETY: `y` is this thread's, `cols.len() · m` floats long.
+                unsafe {
+                    gemm_columns(kernel, w, m, 0..m.div_ceil(BLOCK), cols.len(), &ra, &rb, &taps, y.as_mut_ptr(), y.len(), |j| j * m)
+                };
+                y
+            };
+            let by_class = run(0..n);
+            let in_order = run(0..5);
+            let alone: Vec<f32> = (0..n).flat_map(|j| run(j..j + 1)).collect();
+            let differ = |x: &[f32], y: &[f32]| x.iter().zip(y).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+            assert_eq!(differ(&by_class, &alone), 0, "{kernel:?} {name}: outputs differ, by class vs alone");
+            assert_eq!(differ(&in_order, &alone[..5 * m]), 0, "{kernel:?} {name}: outputs differ, in order vs alone");
+            assert!(by_class.iter().all(|v| v.is_finite() && *v != 0.0));
+        }
+    }
+
     /// Both kernels, on columns scattered over two inputs, against the f64 sum (121 columns:
     /// more passes than are looked up once per call; 6 columns of 130 channels: two pairs of
     /// blocks and a 2-channel tail).
@@ -714,6 +927,8 @@ mod tests {
             (200, 25, 17, 3),
             (48, 121, 7, 2),
             (130, 6, 9, 9),
+            // No columns (a denoising team member with no rows of its own).
+            (40, 0, 9, 9),
         ] {
             let k = ka + kb;
             let w: Vec<f32> = (0..m * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
