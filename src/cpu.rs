@@ -346,12 +346,19 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
 /// 0.471; f16 K = 3 0.197 vs 0.193. Session 8, the same kind of host at half its peak (261
 /// GFLOP/s measured, 2–7 % steal): f32 K = 3 0.459–0.480 vs 0.387–0.465, K = 4 0.485–0.521 vs
 /// 0.485–0.629, K = 5 0.504–0.580 vs 0.533–0.729 with up to twice the p90, K = 6 0.567–0.568 vs
-/// 0.653–0.830; f16 K = 2 0.260–0.289 vs 0.271–0.278, K = 3 0.350–0.356 vs 0.372–0.384. A
-/// spinning team loses whenever either core is slow or taken away, so the threshold is the
-/// largest K at which it lost on neither host.
+/// 0.653–0.830; f16 K = 2 0.260–0.289 vs 0.271–0.278, K = 3 0.350–0.356 vs 0.372–0.384.
+/// Session 9, a host at half its peak again (256 GFLOP/s, up to 10 % steal), after the skinny
+/// GEMM passed its columns by class ([`crate::ops::skinny_gemm::MIN_CLASS_COLS`], which the
+/// team's calls on all K rows reach from K = 4): f32 K = 4 0.519–0.536 vs 0.471–0.503, K = 5
+/// 0.537–0.624 vs 0.553–0.557 (five runs, the team ahead in three and the steadier), K = 6
+/// 0.602–0.629 vs 0.609–0.629, K = 8 0.721–0.749 vs 0.790–0.819; f16 K = 2, 3 and 5 even; the
+/// paper preset (its encoder between the loops), 30 predictions a run, p50 and p90: K = 5
+/// 0.614–0.618 and 0.659–0.754 vs 0.602–0.612 and 0.653–0.680. A spinning team loses whenever
+/// either core is slow or taken away, so the threshold is the largest K at which it did not
+/// lose on either kind of host.
 pub fn team_max_rows(weights: Precision) -> usize {
     match weights {
-        Precision::F32 => 3,
+        Precision::F32 => 5,
         Precision::F16 => 2,
     }
 }

@@ -42,9 +42,10 @@ fn team_row_split_and_one_core_compute_the_same_rows() {
         }
         pairs.push((format!("row split of {} rows vs one core", max + 1), rows.sample_norm.clone(), alone.sample_norm.clone()));
         pairs.push((format!("row split of {} rows, first ε̂, vs one core", max + 1), rows.first_eps.clone(), alone.first_eps.clone()));
-        // The skinny GEMM (its reduction cut at the same taps whichever columns share a pass)
-        // and the epilogue compute every output in the same order whatever the rows and channels
-        // a part holds, so they agree to the bit.
+        // The skinny GEMM (a column's sum one chain in the same order whichever columns share
+        // its calls: by class in a team of 5 rows and on one core, in order in the row split's
+        // halves) and the epilogue compute every output in the same order whatever the rows and
+        // channels a part holds, so they agree to the bit.
         for (name, a, b) in &pairs {
             let differ = a.iter().zip(b).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
             let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
