@@ -21,12 +21,12 @@
 //! A convolution's column whose taps fall partly on zero padding skips them ([`Taps`]), so at
 //! the U-Net's T = 2 a k = 3 convolution does two thirds of its products. Columns that read the
 //! same taps form a class (at T = 2: the first and the second time step of every row). When
-//! every class has at least [`MIN_CLASS_COLS`] columns, each pass holds one class and reduces
-//! its taps in one call; else a pass holds columns in order, its reduction is cut at the tap
-//! boundaries and each part runs on just the columns that read it, so each weight is read once
-//! per pass, but on fewer columns per call. Either way a column's sum is one chain in the same
-//! order (its taps of `a`, then of `b`), so the team, the row split and one core agree to the
-//! bit.
+//! there are two to eight classes and each has at least [`MIN_CLASS_COLS`] columns, each pass
+//! holds one class and reduces its taps in one call per block (or pair of blocks); else a pass
+//! holds columns in order, its reduction is cut at the tap boundaries and each part runs on
+//! just the columns that read it, so each weight is read once per pass, but on fewer columns
+//! per call. Either way a column's sum is one chain in the same order (its taps of `a`, then of
+//! `b`), so the team, the row split and one core agree to the bit.
 //!
 //! The packed weights are f32, or, as an option ([`Precision::F16`]), IEEE half floats that the
 //! kernel widens to f32 as it loads them: the products and sums stay f32, only the weights are
@@ -209,7 +209,7 @@ pub struct Taps<F> {
     pub valid: F,
 }
 
-/// Most parts [`Taps`] may cut the runs into (the cuts of a pass are a 128-bit set).
+/// Most parts [`Taps`] may cut the runs into (the cuts of a call are a 128-bit set).
 pub const MAX_TAPS: usize = 127;
 
 /// Every part of every run read.
@@ -249,7 +249,9 @@ impl Kernel {
 ///
 /// # Safety
 /// `y` must be valid for reads and writes of `y_len` floats, and no other thread may access the
-/// written floats (`out(j) + i` for the blocks' channels) while this runs.
+/// written floats (`out(j) + i` for the blocks' channels) while this runs. `a.at`, `b.at`,
+/// `taps.valid` and `out` must give the same answer every time they are asked (they are checked
+/// once, then asked again).
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn gemm_columns<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FT: Fn(usize) -> Range<usize>, FY: Fn(usize) -> usize>(
     kernel: Kernel,
@@ -394,7 +396,7 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
             };
             let (cols, valid) = (p.cols, &p.valid);
             let ys: [*mut f32; MAX_COLS] = std::array::from_fn(|c| y.wrapping_add(p.out[c] + blk * BLOCK));
-            let tile = |wa: *const E, ka: usize, wb: *const E, kb: usize, accumulate: bool| Tile {
+            let tile_at = |wa: *const E, ka: usize, wb: *const E, kb: usize, accumulate: bool| Tile {
                 wa,
                 wb,
                 ka,
@@ -410,8 +412,13 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
                 // Every column reads the same parts `q0..q1`: one call reduces them, of `a`,
                 // then of `b`.
                 let (q0, q1) = (valid[0].start, valid[0].end);
-                let mut t =
-                    tile(wb[q0 * pa * BLOCK..].as_ptr(), (q1 - q0) * pa, wb[(a.len + q0 * pb) * BLOCK..].as_ptr(), (q1 - q0) * pb, false);
+                let mut t = tile_at(
+                    wb[q0 * pa * BLOCK..].as_ptr(),
+                    (q1 - q0) * pa,
+                    wb[(a.len + q0 * pb) * BLOCK..].as_ptr(),
+                    (q1 - q0) * pb,
+                    false,
+                );
                 (t.xa, t.xb) = (p.xa.map(|x| x.wrapping_add(q0 * pa)), p.xb.map(|x| x.wrapping_add(q0 * pb)));
                 call(&mut t, cols);
                 continue;
@@ -428,7 +435,8 @@ unsafe fn gemm_typed<E: Weight, FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, 
                     continue;
                 }
                 for (q0, q1) in segments() {
-                    let mut t = tile(wb[(first + q0 * part) * BLOCK..].as_ptr(), (q1 - q0) * part, std::ptr::null(), 0, true);
+                    // The run (of `a` or of `b`) as the tile's first, with no second.
+                    let mut t = tile_at(wb[(first + q0 * part) * BLOCK..].as_ptr(), (q1 - q0) * part, std::ptr::null(), 0, true);
                     let mut active = 0;
                     for c in (0..cols).filter(|&c| valid[c].start <= q0 && q1 <= valid[c].end) {
                         (t.xa[active], t.y[active]) = (x[c].wrapping_add(q0 * part), ys[c]);
@@ -556,6 +564,7 @@ impl<FA: Fn(usize) -> usize, FB: Fn(usize) -> usize, FT: Fn(usize) -> Range<usiz
         let mut c = 0;
         while c < pass.cols {
             let j = self.j;
+            assert!(j < self.n, "skinny gemm: a class has fewer columns than counted");
             self.j += 1;
             let v = (self.taps.valid)(j);
             if class.is_none_or(|class| *class == v) {
@@ -604,7 +613,8 @@ struct Tile<E> {
     xa: [*const f32; MAX_COLS],
     xb: [*const f32; MAX_COLS],
     y: [*mut f32; MAX_COLS],
-    /// Channels of the block that exist (≤ 32); the rest are computed on zero weights, not stored.
+    /// Channels of the block that exist (≤ 32, or ≤ 64 with `second`); the rest are computed on
+    /// zero weights, not stored.
     lanes: usize,
     /// Whether the sums go on from the outputs (a column's sum so far) rather than from zero.
     accumulate: bool,
@@ -870,11 +880,13 @@ mod tests {
 
     /// A column's sum is the same to the bit whichever columns share its calls: passed by class
     /// (all 14 columns, three classes of at least `MIN_CLASS_COLS`), in order with the reduction
-    /// cut at the taps (the first 5, of all three classes), or alone; for both kernels and both
-    /// weight types, with a second run.
+    /// cut at the taps (the first 5, of all three classes, each part on two blocks at once; the
+    /// first 8, more than a call on two blocks takes), alone, or on blocks from the second on
+    /// (as a team member runs its channels); for both kernels and both weight types, with a
+    /// second run and a last block of 16 channels.
     #[test]
     fn a_columns_sum_is_the_same_whichever_columns_share_its_calls() {
-        let (m, count, pa, pb) = (96, 3, 8, 4);
+        let (m, count, pa, pb) = (80, 3, 8, 4);
         let (ka, kb) = (count * pa, count * pb);
         let n = 14;
         // Classes as a k = 3 convolution's at T = 2 and 3: the first time step, inner ones, the last.
@@ -889,26 +901,32 @@ mod tests {
         let b: Vec<f32> = (0..n * kb).map(|i| ((i * 29 % 89) as f32 - 44.0) / 43.0).collect();
         let packed = PackedBuf::new(pack_blocked(&w, m, ka + kb, BLOCK), Precision::F32);
         let halves = PackedBuf::new(pack_blocked(&w, m, ka + kb, BLOCK), Precision::F16);
+        let all_blocks = 0..m.div_ceil(BLOCK);
         for (kernel, (w, name)) in kernels().flat_map(|k| [(k, (packed.as_packed(), "f32")), (k, (halves.as_packed(), "f16"))]) {
-            // Columns `cols` in one call: their outputs.
-            let run = |cols: Range<usize>| {
+            // Columns `cols` in one call on `blocks`: their outputs (NaN in the other blocks).
+            let run = |cols: Range<usize>, blocks: Range<usize>| {
                 let j0 = cols.start;
                 let (ra, rb) = (Runs { x: &a, len: ka, at: |j| (j0 + j) * ka }, Runs { x: &b, len: kb, at: |j| (j0 + j) * kb });
                 let taps = Taps { count, valid: |j| valid(j0 + j) };
                 let mut y = vec![f32::NAN; cols.len() * m];
                 // SAFETY: `y` is this thread's, `cols.len() · m` floats long.
-                unsafe {
-                    gemm_columns(kernel, w, m, 0..m.div_ceil(BLOCK), cols.len(), &ra, &rb, &taps, y.as_mut_ptr(), y.len(), |j| j * m)
-                };
+                unsafe { gemm_columns(kernel, w, m, blocks, cols.len(), &ra, &rb, &taps, y.as_mut_ptr(), y.len(), |j| j * m) };
                 y
             };
-            let by_class = run(0..n);
-            let in_order = run(0..5);
-            let alone: Vec<f32> = (0..n).flat_map(|j| run(j..j + 1)).collect();
+            let by_class = run(0..n, all_blocks.clone());
+            assert!(by_class.iter().all(|v| v.is_finite() && *v != 0.0));
+            let alone: Vec<f32> = (0..n).flat_map(|j| run(j..j + 1, all_blocks.clone())).collect();
             let differ = |x: &[f32], y: &[f32]| x.iter().zip(y).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
             assert_eq!(differ(&by_class, &alone), 0, "{kernel:?} {name}: outputs differ, by class vs alone");
-            assert_eq!(differ(&in_order, &alone[..5 * m]), 0, "{kernel:?} {name}: outputs differ, in order vs alone");
-            assert!(by_class.iter().all(|v| v.is_finite() && *v != 0.0));
+            for cols in [5, 8] {
+                let in_order = run(0..cols, all_blocks.clone());
+                assert_eq!(differ(&in_order, &alone[..cols * m]), 0, "{kernel:?} {name}: outputs differ, {cols} in order vs alone");
+            }
+            let later = run(0..n, 1..all_blocks.end);
+            for (j, (l, y)) in later.chunks(m).zip(by_class.chunks(m)).enumerate() {
+                assert!(l[..BLOCK].iter().all(|v| v.is_nan()), "{kernel:?} {name}: column {j} written outside its blocks");
+                assert_eq!(differ(&l[BLOCK..], &y[BLOCK..]), 0, "{kernel:?} {name}: column {j} differs on blocks 1.. alone");
+            }
         }
     }
 
