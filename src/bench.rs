@@ -10,7 +10,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::config::ModelConfig;
-use crate::cpu::CpuOptions;
+use crate::cpu::{CpuOptions, DenoiseSplit};
 use crate::error::Result;
 use crate::noise::Noise;
 use crate::ops::conv2d::ConvAlgorithm;
@@ -29,6 +29,9 @@ pub struct BenchOptions {
     /// How the CPU backend runs the encoder's 3×3 stride-1 convolutions, for all its rows
     /// (a non-default choice needs every backend to be the CPU).
     pub encoder_convs: ConvAlgorithm,
+    /// How the CPU backend's cores share the denoising loop: each is its own row; the other
+    /// backends run [`DenoiseSplit::Auto`] only.
+    pub denoise_splits: Vec<DenoiseSplit>,
     pub presets: Vec<String>,
     pub samples: Vec<usize>,
     pub steps: Vec<usize>,
@@ -161,55 +164,74 @@ fn precisions(opts: &BenchOptions, backend: BackendChoice) -> Vec<Precision> {
     opts.denoiser_weights.iter().copied().filter(|&w| backend == BackendChoice::Cpu || w == Precision::F32).collect()
 }
 
-/// Warm-up, then `opts.iters` timed predictions of one configuration (no peer yet).
-fn time_row(p: &mut Predictor, preset: &str, bev: &[f32], k: usize, n: usize, opts: &BenchOptions) -> Result<BenchRow> {
+/// The denoising splits `backend` runs: all asked for on the CPU, auto elsewhere.
+fn splits(opts: &BenchOptions, backend: BackendChoice) -> Vec<DenoiseSplit> {
+    opts.denoise_splits.iter().copied().filter(|&s| backend == BackendChoice::Cpu || s == DenoiseSplit::Auto).collect()
+}
+
+/// One configuration on each predictor (no peer yet): their warm-ups, then `opts.iters` rounds
+/// of one timed prediction each, so that the host's drift falls on all of them alike.
+fn time_rows(predictors: &mut [Predictor], preset: &str, bev: &[f32], k: usize, n: usize, opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     let o = PredictOptions { samples: k, steps: n, noise: Noise::Seeded(0) };
-    for _ in 0..opts.warmup {
-        p.predict(bev, &o)?;
+    for p in predictors.iter_mut() {
+        for _ in 0..opts.warmup {
+            p.predict(bev, &o)?;
+        }
     }
-    let (mut total, mut enc, mut den) = (Vec::new(), Vec::new(), Vec::new());
-    let mut dispatches = None;
+    let mut times = vec![(Vec::new(), Vec::new(), Vec::new(), None); predictors.len()];
     for _ in 0..opts.iters {
-        let t = Instant::now();
-        let out = p.predict(bev, &o)?;
-        total.push(t.elapsed().as_secs_f64());
-        enc.push(out.times.encoder_s);
-        den.push(out.times.denoise_s);
-        dispatches = out.dispatches;
+        for (p, (total, enc, den, dispatches)) in predictors.iter_mut().zip(&mut times) {
+            let t = Instant::now();
+            let out = p.predict(bev, &o)?;
+            total.push(t.elapsed().as_secs_f64());
+            enc.push(out.times.encoder_s);
+            den.push(out.times.denoise_s);
+            *dispatches = out.dispatches;
+        }
     }
-    let flops = prediction_flops(p.plan(), k, n);
-    let p50 = quantile(&total, 0.5);
-    Ok(BenchRow {
-        backend: p.backend_name(),
-        preset: preset.to_string(),
-        samples: k,
-        steps: n,
-        iters: opts.iters,
-        p50_s: p50,
-        p99_s: quantile(&total, 0.99),
-        max_s: quantile(&total, 1.0),
-        encoder_p50_s: quantile(&enc, 0.5),
-        denoise_p50_s: quantile(&den, 0.5),
-        flops,
-        gflops_per_s: flops / p50 / 1e9,
-        encoder_gflops_per_s: 2.0 * Plan::macs(&p.plan().encoder, k) as f64 / quantile(&enc, 0.5) / 1e9,
-        dispatches,
-        peer: Vec::new(),
-    })
+    Ok((predictors.iter().zip(times))
+        .map(|(p, (total, enc, den, dispatches))| {
+            let flops = prediction_flops(p.plan(), k, n);
+            let p50 = quantile(&total, 0.5);
+            BenchRow {
+                backend: p.backend_name(),
+                preset: preset.to_string(),
+                samples: k,
+                steps: n,
+                iters: opts.iters,
+                p50_s: p50,
+                p99_s: quantile(&total, 0.99),
+                max_s: quantile(&total, 1.0),
+                encoder_p50_s: quantile(&enc, 0.5),
+                denoise_p50_s: quantile(&den, 0.5),
+                flops,
+                gflops_per_s: flops / p50 / 1e9,
+                encoder_gflops_per_s: 2.0 * Plan::macs(&p.plan().encoder, k) as f64 / quantile(&enc, 0.5) / 1e9,
+                dispatches,
+                peer: Vec::new(),
+            }
+        })
+        .collect())
 }
 
 /// Pause after each peer run before our next configuration.
 const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
 
-/// Runs every configuration; one predictor per (backend, preset, denoiser weight precision),
-/// built for the largest K. A configuration's rows (one per precision) run back to back, then the
-/// peer once for all of them.
+/// Runs every configuration; one predictor per (backend, preset, denoiser weight precision,
+/// denoising split), built for the largest K. A configuration's rows (one per precision and
+/// split) run interleaved, prediction by prediction, then the peer once for all of them.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     if opts.denoiser_weights.is_empty() {
         return Err(crate::error::Error::arg("denoiser-weights", "expected at least one of f32, f16"));
     }
     if let Some(b) = opts.backends.iter().find(|&&b| precisions(opts, b).is_empty()) {
         return Err(crate::error::Error::arg("denoiser-weights", format!("{b:?} runs f32 denoiser weights only (f16 is a cpu option)")));
+    }
+    if opts.denoise_splits.is_empty() {
+        return Err(crate::error::Error::arg("denoise-split", "expected at least one of auto, team, rows"));
+    }
+    if let Some(b) = opts.backends.iter().find(|&&b| splits(opts, b).is_empty()) {
+        return Err(crate::error::Error::arg("denoise-split", format!("{b:?} runs the auto split only (team and rows are cpu options)")));
     }
     if opts.encoder_convs != ConvAlgorithm::default() {
         if let Some(b) = opts.backends.iter().find(|&&b| b != BackendChoice::Cpu) {
@@ -219,8 +241,8 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
             ));
         }
     }
-    let engines: usize = opts.backends.iter().map(|&b| precisions(opts, b).len()).sum();
-    let total = engines * opts.presets.len() * opts.samples.len() * opts.steps.len();
+    let configs = opts.presets.len() * opts.samples.len() * opts.steps.len();
+    let total = configs * opts.backends.iter().map(|&b| precisions(opts, b).len() * splits(opts, b).len()).sum::<usize>();
     let bar = crate::dataset::progress_bar(opts.progress, total as u64, "bench");
     let mut rows = Vec::new();
     let max_k = opts.samples.iter().copied().max().unwrap_or(1);
@@ -229,15 +251,10 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
             let cfg = ModelConfig::preset(preset)?;
             let source = WeightSource::init(0);
             let mut predictors = (precisions(opts, backend).into_iter())
-                .map(|w| {
-                    Predictor::from_source_with(
-                        cfg.clone(),
-                        &source,
-                        false,
-                        backend,
-                        max_k,
-                        CpuOptions { denoiser_weights: w, encoder_convs: opts.encoder_convs },
-                    )
+                .flat_map(|w| splits(opts, backend).into_iter().map(move |s| (w, s)))
+                .map(|(w, s)| {
+                    let cpu = CpuOptions { denoiser_weights: w, encoder_convs: opts.encoder_convs, denoise_split: s };
+                    Predictor::from_source_with(cfg.clone(), &source, false, backend, max_k, cpu)
                 })
                 .collect::<Result<Vec<_>>>()?;
             // The peer reads the very same weights from a file.
@@ -253,10 +270,8 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
             for &k in &opts.samples {
                 for &n in &opts.steps {
                     let first = rows.len();
-                    for p in &mut predictors {
-                        rows.push(time_row(p, preset, &bev, k, n, opts)?);
-                        bar.inc(1);
-                    }
+                    rows.extend(time_rows(&mut predictors, preset, &bev, k, n, opts)?);
+                    bar.inc(predictors.len() as u64);
                     if let Some(python) = &opts.peer {
                         let mut peer = vec![run_peer(python, &weights_file, k, n, opts, "eager")];
                         if opts.peer_compile && (opts.peer_compile_samples.is_empty() || opts.peer_compile_samples.contains(&k)) {

@@ -8,7 +8,8 @@
 //! at most [`team_max_rows`] rows (where a step is bound by streaming the weights, which the row
 //! split makes both cores read in full) the two cores instead run the loop as a team: the
 //! U-Net's 128- and 256-channel convolutions split their output channels, the members meeting at
-//! a spinning barrier around them, and the rest runs by rows ([`denoise_team`]).
+//! a barrier around them (spinning, then asleep), and the rest runs by rows ([`denoise_team`]).
+//! [`CpuOptions::denoise_split`] pins either way.
 //!
 //! Layouts: the U-Net's activations are kept channels-last with zero rows at both ends
 //! ([`step_layouts`], [`SeqLayout::ChannelsLast`]), so that the denoiser's convolutions read
@@ -16,7 +17,9 @@
 //! layout, which the DDPM update, the caller and the GPU backend share.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::time::Instant;
+use std::sync::OnceLock;
+use std::thread::Thread;
+use std::time::{Duration, Instant};
 
 use crate::backend::{Backend, RawPrediction, Request, StageTimes};
 use crate::cpu_arena::{self, Placement};
@@ -143,6 +146,56 @@ pub struct CpuOptions {
     /// default: a quarter of the multiply-adds, the sum changed by rounding) or the direct kernel
     /// (closer to the exact sum; a slower encoder, docs/PERFORMANCE.md).
     pub encoder_convs: ConvAlgorithm,
+    /// How two cores share the denoising loop: as a team up to [`team_max_rows`] rows and by
+    /// rows above (the default), or always one way. Every way computes the same numbers, to the
+    /// bit (`tests/cpu_denoise_split.rs`); only the time differs.
+    pub denoise_split: DenoiseSplit,
+}
+
+/// How the CPU executor's two cores share the denoising loop ([`CpuOptions::denoise_split`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum DenoiseSplit {
+    /// A team up to [`team_max_rows`] rows, by rows above.
+    #[default]
+    Auto,
+    /// Always a team: the heavy convolutions split by output channels, the members meeting at
+    /// a barrier around them ([`denoise_team`]).
+    Team,
+    /// Always by rows: each core runs every step on its share of the rows, without meeting.
+    Rows,
+}
+
+impl std::str::FromStr for DenoiseSplit {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "auto" => Ok(DenoiseSplit::Auto),
+            "team" => Ok(DenoiseSplit::Team),
+            "rows" => Ok(DenoiseSplit::Rows),
+            other => Err(format!("expected auto, team or rows, got `{other}`")),
+        }
+    }
+}
+
+impl std::fmt::Display for DenoiseSplit {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str(match self {
+            DenoiseSplit::Auto => "auto",
+            DenoiseSplit::Team => "team",
+            DenoiseSplit::Rows => "rows",
+        })
+    }
+}
+
+impl CpuOptions {
+    /// The most rows a prediction of `max_rows` denoises as a team.
+    fn team_rows(&self, max_rows: usize) -> usize {
+        match self.denoise_split {
+            DenoiseSplit::Auto => max_rows.min(team_max_rows(self.denoiser_weights)),
+            DenoiseSplit::Team => max_rows,
+            DenoiseSplit::Rows => 0,
+        }
+    }
 }
 
 pub struct CpuBackend {
@@ -353,12 +406,16 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
 /// 0.537–0.624 vs 0.553–0.557 (five runs, the team ahead in three and the steadier), K = 6
 /// 0.602–0.629 vs 0.609–0.629, K = 8 0.721–0.749 vs 0.790–0.819; f16 K = 2, 3 and 5 even; the
 /// paper preset (its encoder between the loops), 30 predictions a run, p50 and p90: K = 5
-/// 0.614–0.618 and 0.659–0.754 vs 0.602–0.612 and 0.653–0.680. A spinning team loses whenever
-/// either core is slow or taken away, so the threshold is the largest K at which it did not
-/// lose on either kind of host.
+/// 0.614–0.618 and 0.659–0.754 vs 0.602–0.612 and 0.653–0.680: even. With another process
+/// busy on both cores (a `cargo` build), 10 steps, ms: the team at K = 1 11–50 and at K = 5
+/// 49–97 against the row split's 5–6 and 15–16 (20–28 at K = 5 once the barrier sleeps, see
+/// [`SPIN_BEFORE_SLEEP`], still behind the row split's 11–20): a team waits for a member that
+/// lost its core, the row split does not. So the threshold stays where the team wins clearly on
+/// a host to itself (K ≤ 3, at K = 1 by 1.35–2×); [`CpuOptions::denoise_split`] takes the team
+/// further on a host whose cores are the engine's (session 7: K = 5 0.373 → 0.320 ms).
 pub fn team_max_rows(weights: Precision) -> usize {
     match weights {
-        Precision::F32 => 5,
+        Precision::F32 => 3,
         Precision::F16 => 2,
     }
 }
@@ -399,38 +456,81 @@ fn team_shares(plan: &Plan) -> Vec<Share> {
         .collect()
 }
 
+/// How long a team member spins at the barrier before it sleeps until the other arrives. The
+/// members' waits are a few µs; a longer one means the other member lost its core (to another
+/// process, or to the hypervisor), and spinning on would hold this core from whatever took that
+/// one, and from the other member itself.
+const SPIN_BEFORE_SLEEP: Duration = Duration::from_micros(50);
+
+/// The two-member barrier of a denoising team: it spins, then sleeps (`SPIN_BEFORE_SLEEP`).
 struct SpinBarrier {
     arrived: AtomicUsize,
     generation: AtomicUsize,
     /// Set when a member panics, so that the other stops waiting for it.
     poisoned: AtomicBool,
+    /// Per member: its thread, and whether it is going to sleep (so that the other wakes it).
+    threads: [OnceLock<Thread>; 2],
+    sleeping: [AtomicBool; 2],
 }
 
 impl SpinBarrier {
     fn new() -> Self {
-        SpinBarrier { arrived: AtomicUsize::new(0), generation: AtomicUsize::new(0), poisoned: AtomicBool::new(false) }
+        SpinBarrier {
+            arrived: AtomicUsize::new(0),
+            generation: AtomicUsize::new(0),
+            poisoned: AtomicBool::new(false),
+            threads: [OnceLock::new(), OnceLock::new()],
+            sleeping: [AtomicBool::new(false), AtomicBool::new(false)],
+        }
     }
 
-    /// Returns once both threads have called it; what either wrote before is visible after.
+    /// Registers the calling thread as `member` (before its first wait).
+    fn join(&self, member: usize) {
+        self.threads[member].set(std::thread::current()).expect("a denoising team member joined twice");
+    }
+
+    /// Returns once both members have called it; what either wrote before is visible after.
     /// While it waits, it asks for `ahead` (the weights its thread reads next) line by line, into
     /// L2: the waiting is otherwise lost, and the weights come from L3 once per step.
-    fn wait(&self, ahead: &[u8]) {
+    fn wait(&self, member: usize, ahead: &[u8]) {
         let generation = self.generation.load(Ordering::Acquire);
         if self.arrived.fetch_add(1, Ordering::AcqRel) == 1 {
             self.arrived.store(0, Ordering::Relaxed);
-            self.generation.store(generation + 1, Ordering::Release);
-        } else {
-            let mut lines = ahead.chunks(64);
-            while self.generation.load(Ordering::Acquire) == generation {
-                assert!(!self.poisoned.load(Ordering::Relaxed), "the other denoising team member panicked");
-                match lines.next() {
-                    #[cfg(target_arch = "x86_64")]
-                    // SAFETY: a prefetch has no architectural effect; the address is inside `ahead`.
-                    Some(line) => unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(line.as_ptr().cast()) },
-                    _ => std::hint::spin_loop(),
-                }
+            self.generation.store(generation + 1, Ordering::SeqCst);
+            if self.sleeping[1 - member].swap(false, Ordering::SeqCst) {
+                self.threads[1 - member].get().expect("both members joined").unpark();
+            }
+            return;
+        }
+        let passed = || {
+            assert!(!self.poisoned.load(Ordering::Relaxed), "the other denoising team member panicked");
+            self.generation.load(Ordering::Acquire) != generation
+        };
+        let mut lines = ahead.chunks(64);
+        let start = Instant::now();
+        for spins in 1u32.. {
+            if passed() {
+                return;
+            }
+            match lines.next() {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: a prefetch has no architectural effect; the address is inside `ahead`.
+                Some(line) => unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(line.as_ptr().cast()) },
+                _ => std::hint::spin_loop(),
+            }
+            if spins % 64 == 0 && start.elapsed() > SPIN_BEFORE_SLEEP {
+                break;
             }
         }
+        // Asleep until the other member arrives: it sees the flag (both orders are sequentially
+        // consistent, so either it sees the flag or this member sees the new generation) and
+        // unparks this thread; the timeout only bounds how late a panic of the other is noticed.
+        self.sleeping[member].store(true, Ordering::SeqCst);
+        while self.generation.load(Ordering::SeqCst) == generation {
+            assert!(!self.poisoned.load(Ordering::Relaxed), "the other denoising team member panicked");
+            std::thread::park_timeout(Duration::from_millis(1));
+        }
+        self.sleeping[member].store(false, Ordering::Relaxed);
     }
 }
 
@@ -469,6 +569,7 @@ fn denoise_team(
     barrier: &SpinBarrier,
 ) {
     let _poison = PoisonOnPanic(barrier);
+    barrier.join(member);
     let ops = &sh.plan.step;
     // This member's output channels of a convolution shared by channels.
     let part = |cout: usize, mid: usize| if member == 0 { 0..mid } else { mid..cout };
@@ -497,7 +598,7 @@ fn denoise_team(
                 // Only this member's rows: the other member's are its own until they meet.
                 run(sh, op, &mut row_bufs, scratch, &row_ctx, 1);
                 if shares[next] == Share::Channels {
-                    barrier.wait(mine(next));
+                    barrier.wait(member, mine(next));
                 }
                 continue;
             }
@@ -539,7 +640,7 @@ fn denoise_team(
                 }
                 _ => unreachable!("team_shares shares only convolutions by channels"),
             }
-            barrier.wait(mine(next));
+            barrier.wait(member, mine(next));
         }
     }
 }
@@ -576,7 +677,7 @@ impl CpuBackend {
         let all_ops = plan.encoder.iter().chain(&plan.step).chain(&plan.finish);
         let len = all_ops.map(|op| scratch_len(op, max_rows, threads)).max().unwrap_or(0);
         // The second scratch serves half the rows of a row split, or all of a team's.
-        let second_rows = max_rows.div_ceil(2).max(max_rows.min(team_max_rows(options.denoiser_weights)));
+        let second_rows = max_rows.div_ceil(2).max(options.team_rows(max_rows));
         let step_len = plan.step.iter().map(|op| scratch_len(op, second_rows, 1)).max().unwrap_or(0);
         let mut packed_2d = vec![None; plan.params.len()];
         for op in &plan.encoder {
@@ -631,6 +732,13 @@ impl Backend for CpuBackend {
         if self.options.denoiser_weights == Precision::F16 {
             name += ", f16 denoiser weights";
         }
+        match self.options.denoise_split {
+            DenoiseSplit::Auto => {}
+            DenoiseSplit::Team if self.threads >= 2 => name += ", denoising as a team",
+            DenoiseSplit::Rows if self.threads >= 2 => name += ", denoising by rows",
+            // One core: neither way of sharing applies.
+            _ => {}
+        }
         if self.options.encoder_convs == ConvAlgorithm::Direct && conv2d::has_packed_kernels() {
             name += ", direct encoder convs";
         }
@@ -661,7 +769,7 @@ impl Backend for CpuBackend {
         let t = plan.waypoints;
         trajectory::init_sample(req.noise, rows, t, &mut self.bufs[plan.sample]);
         let per = 2 * t;
-        if !req.coefs.is_empty() && self.threads >= 2 && rows <= team_max_rows(self.options.denoiser_weights) {
+        if !req.coefs.is_empty() && self.threads >= 2 && rows <= self.options.team_rows(self.max_rows) {
             let rows_a = rows.div_ceil(2);
             // One raw pointer per buffer, taken once and shared by both members' views.
             let raw: Vec<(*mut f32, usize)> = self.bufs.iter_mut().map(|b| (b.as_mut_ptr(), b.len())).collect();
@@ -752,6 +860,50 @@ mod tests {
     use super::*;
     use crate::weights::WeightSource;
     use crate::{model, ModelConfig};
+
+    /// The team's barrier orders the members' work whether the waiter spins or sleeps (a member
+    /// that comes late by more than `SPIN_BEFORE_SLEEP`), and a member that panics while the
+    /// other sleeps does not leave it waiting.
+    #[test]
+    fn the_barrier_holds_a_member_until_the_other_arrives_even_asleep() {
+        let barrier = SpinBarrier::new();
+        let done = AtomicUsize::new(0);
+        std::thread::scope(|scope| {
+            scope.spawn(|| {
+                barrier.join(1);
+                for i in 0..12 {
+                    // Every third round, late enough that member 0 goes to sleep.
+                    if i % 3 == 0 {
+                        std::thread::sleep(SPIN_BEFORE_SLEEP * 40);
+                    }
+                    done.fetch_add(1, Ordering::SeqCst);
+                    barrier.wait(1, &[]);
+                }
+            });
+            barrier.join(0);
+            for i in 0..12 {
+                barrier.wait(0, &[]);
+                // Member 1 has finished round i, and at most started round i + 1.
+                let d = done.load(Ordering::SeqCst);
+                assert!(d == i + 1 || d == i + 2, "round {i}: member 1 has done {d} rounds");
+            }
+        });
+        let barrier = SpinBarrier::new();
+        std::thread::scope(|scope| {
+            let late = scope.spawn(|| {
+                let _poison = PoisonOnPanic(&barrier);
+                barrier.join(1);
+                std::thread::sleep(SPIN_BEFORE_SLEEP * 40);
+                panic!("member 1 fails before it arrives");
+            });
+            barrier.join(0);
+            let waited = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| barrier.wait(0, &[])));
+            assert!(late.join().is_err());
+            let message = waited.expect_err("member 0 passed a barrier member 1 never reached");
+            let text = message.downcast_ref::<&str>().map(|m| m.to_string()).or_else(|| message.downcast_ref::<String>().cloned());
+            assert!(text.is_some_and(|m| m.contains("the other denoising team member panicked")), "member 0 stopped for another reason");
+        });
+    }
 
     /// The team shares by channels one stretch of the step that starts and ends at a heavy
     /// convolution and holds every heavy one; nothing outside it. (The split test compares the

@@ -30,7 +30,7 @@ pub mod weights;
 pub mod xy_csv;
 
 pub use config::ModelConfig;
-pub use cpu::CpuOptions;
+pub use cpu::{CpuOptions, DenoiseSplit};
 pub use error::{Error, Result};
 pub use noise::Noise;
 pub use ops::conv2d::ConvAlgorithm;

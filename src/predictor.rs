@@ -152,6 +152,15 @@ impl Predictor {
                     ),
                 ));
             }
+            if cpu.denoise_split != default.denoise_split {
+                return Err(Error::arg(
+                    "denoise-split",
+                    format!(
+                        "denoising split `{}` is an option of the CPU backend; choose backend cpu (got {backend:?})",
+                        cpu.denoise_split
+                    ),
+                ));
+            }
         }
         if max_samples == 0 {
             return Err(Error::arg("samples", "K must be at least 1"));

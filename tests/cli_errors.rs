@@ -219,6 +219,11 @@ fn an_unknown_or_misplaced_cpu_option_is_refused() {
         &["encoder-convs", "fft", "winograd", "direct"],
     );
     fails_naming(predict(&good(), weights(), &["--backend", "gpu", "--encoder-convs", "direct"]), &["encoder-convs", "cpu"]);
+    fails_naming(
+        predict(&good(), weights(), &["--backend", "cpu", "--denoise-split", "halves"]),
+        &["denoise-split", "halves", "auto", "team", "rows"],
+    );
+    fails_naming(predict(&good(), weights(), &["--backend", "gpu", "--denoise-split", "team"]), &["denoise-split", "team", "cpu"]);
     let bench = |args: &[&str]| {
         let out = Command::new(BIN).arg("bench").args(args).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr).to_string();
@@ -228,4 +233,6 @@ fn an_unknown_or_misplaced_cpu_option_is_refused() {
     fails_naming(bench(&["--backends", "gpu", "--denoiser-weights", "f16"]), &["denoiser-weights", "f16", "cpu"]);
     fails_naming(bench(&["--denoiser-weights", "f32,bf16"]), &["denoiser-weights", "bf16"]);
     fails_naming(bench(&["--backends", "cpu,gpu", "--encoder-convs", "direct"]), &["encoder-convs", "Gpu", "cpu"]);
+    fails_naming(bench(&["--denoise-split", "auto,bogus"]), &["denoise-split", "bogus"]);
+    fails_naming(bench(&["--backends", "gpu", "--denoise-split", "rows"]), &["denoise-split", "Gpu", "cpu"]);
 }
