@@ -507,7 +507,8 @@ impl SpinBarrier {
             self.generation.load(Ordering::Acquire) != generation
         };
         let mut lines = ahead.chunks(64);
-        let start = Instant::now();
+        // The clock is read only from the 64th spin on (most waits end before).
+        let mut start = None;
         for spins in 1u32.. {
             if passed() {
                 return;
@@ -518,15 +519,20 @@ impl SpinBarrier {
                 Some(line) => unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(line.as_ptr().cast()) },
                 _ => std::hint::spin_loop(),
             }
-            if spins % 64 == 0 && start.elapsed() > SPIN_BEFORE_SLEEP {
+            if spins % 64 == 0 && start.get_or_insert_with(Instant::now).elapsed() > SPIN_BEFORE_SLEEP {
                 break;
             }
         }
         // Asleep until the other member arrives: it sees the flag (both orders are sequentially
         // consistent, so either it sees the flag or this member sees the new generation) and
-        // unparks this thread; the timeout only bounds how late a panic of the other is noticed.
-        self.sleeping[member].store(true, Ordering::SeqCst);
-        while self.generation.load(Ordering::SeqCst) == generation {
+        // unparks this thread. The flag is raised again before each sleep, since any unpark
+        // (one the other member meant for an earlier meeting, or a spurious one) lowers it; the
+        // timeout only bounds how late a panic of the other is noticed.
+        loop {
+            self.sleeping[member].store(true, Ordering::SeqCst);
+            if self.generation.load(Ordering::SeqCst) != generation {
+                break;
+            }
             assert!(!self.poisoned.load(Ordering::Relaxed), "the other denoising team member panicked");
             std::thread::park_timeout(Duration::from_millis(1));
         }

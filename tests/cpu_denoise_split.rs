@@ -33,23 +33,23 @@ fn team_row_split_and_one_core_compute_the_same_rows() {
         // The team with one row (member 1 has no rows of its own), two, an odd split (3 + 2, the
         // skinny GEMM's calls on all 5 rows passed by class, the row split's halves in order),
         // and six rows; the row split on the same; auto at its threshold and one above.
-        let mut runs: Vec<(String, Prediction)> = Vec::new();
+        let mut runs: Vec<(String, usize, Prediction)> = Vec::new();
         for k in [1, 2, 5, MOST] {
             for (split, label) in [(DenoiseSplit::Team, "as a team"), (DenoiseSplit::Rows, "by rows")] {
                 let p = predict(&two, k, weights, split);
                 assert!(p.backend.contains(label), "{weights} {split}: the backend is named `{}`", p.backend);
-                runs.push((format!("{split} with {k} rows"), p));
+                runs.push((format!("{split} with {k} rows"), k, p));
             }
         }
         for k in [team_max_rows(weights), team_max_rows(weights) + 1] {
-            runs.push((format!("auto with {k} rows"), predict(&two, k, weights, DenoiseSplit::Auto)));
+            runs.push((format!("auto with {k} rows"), k, predict(&two, k, weights, DenoiseSplit::Auto)));
         }
         // The skinny GEMM (a column's sum one chain in the same order whichever columns share
         // its calls) and the epilogue compute every output in the same order whatever the rows
         // and channels a part holds, so they agree to the bit.
-        for (name, p) in &runs {
+        for (name, k, p) in &runs {
             let per = p.sample_norm.len();
-            assert!(per > 0 && per % 16 == 0, "{weights} {name}: {per} values");
+            assert_eq!(per, k * 8 * 2, "{weights} {name}: {per} values");
             for (what, a, b) in [("sample", &p.sample_norm, &alone.sample_norm[..per]), ("first ε̂", &p.first_eps, &alone.first_eps[..per])]
             {
                 let differ = a.iter().zip(b).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
