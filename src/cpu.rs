@@ -408,7 +408,7 @@ fn denoise(sh: &Shared, mut bufs: Bufs, scratch: &mut [f32], first_eps: &mut [f3
 /// paper preset (its encoder between the loops), 30 predictions a run, p50 and p90: K = 5
 /// 0.614–0.618 and 0.659–0.754 vs 0.602–0.612 and 0.653–0.680: even. With another process
 /// busy on both cores (a `cargo` build), 10 steps, ms: the team at K = 1 11–50 and at K = 5
-/// 49–97 against the row split's 5–6 and 15–16 (20–28 at K = 5 once the barrier sleeps, see
+/// 49–97 against the row split's 5–6 and 15–16 (19–28 at K = 5 once the barrier sleeps, see
 /// [`SPIN_BEFORE_SLEEP`], still behind the row split's 11–20): a team waits for a member that
 /// lost its core, the row split does not. So the threshold stays where the team wins clearly on
 /// a host to itself (K ≤ 3, at K = 1 by 1.35–2×); [`CpuOptions::denoise_split`] takes the team
