@@ -463,7 +463,7 @@ fn team_shares(plan: &Plan) -> Vec<Share> {
 const SPIN_BEFORE_SLEEP: Duration = Duration::from_micros(50);
 
 /// The two-member barrier of a denoising team: it spins, then sleeps (`SPIN_BEFORE_SLEEP`).
-struct SpinBarrier {
+struct TeamBarrier {
     arrived: AtomicUsize,
     generation: AtomicUsize,
     /// Set when a member panics, so that the other stops waiting for it.
@@ -473,9 +473,9 @@ struct SpinBarrier {
     sleeping: [AtomicBool; 2],
 }
 
-impl SpinBarrier {
+impl TeamBarrier {
     fn new() -> Self {
-        SpinBarrier {
+        TeamBarrier {
             arrived: AtomicUsize::new(0),
             generation: AtomicUsize::new(0),
             poisoned: AtomicBool::new(false),
@@ -541,7 +541,7 @@ impl SpinBarrier {
 }
 
 /// Poisons the barrier if its member unwinds.
-struct PoisonOnPanic<'a>(&'a SpinBarrier);
+struct PoisonOnPanic<'a>(&'a TeamBarrier);
 
 impl Drop for PoisonOnPanic<'_> {
     fn drop(&mut self) {
@@ -572,7 +572,7 @@ fn denoise_team(
     coefs: &[StepCoefs],
     shares: &[Share],
     member: usize,
-    barrier: &SpinBarrier,
+    barrier: &TeamBarrier,
 ) {
     let _poison = PoisonOnPanic(barrier);
     barrier.join(member);
@@ -793,7 +793,7 @@ impl Backend for CpuBackend {
             let (rows_view_a, rows_view_b) = (row_slots(0, rows_a), row_slots(rows_a, rows - rows_a));
             let [scratch_a, scratch_b] = &mut self.scratch;
             let (first_a, first_b) = self.first_eps[..rows * per].split_at_mut(rows_a * per);
-            let barrier = SpinBarrier::new();
+            let barrier = TeamBarrier::new();
             let coefs = req.coefs;
             let ctx_a = Ctx { rows: rows_a, ..ctx };
             let ctx_b = Ctx { rows: rows - rows_a, row0: rows_a, ..ctx };
@@ -872,7 +872,7 @@ mod tests {
     /// other sleeps does not leave it waiting.
     #[test]
     fn the_barrier_holds_a_member_until_the_other_arrives_even_asleep() {
-        let barrier = SpinBarrier::new();
+        let barrier = TeamBarrier::new();
         let done = AtomicUsize::new(0);
         std::thread::scope(|scope| {
             scope.spawn(|| {
@@ -894,7 +894,7 @@ mod tests {
                 assert!(d == i + 1 || d == i + 2, "round {i}: member 1 has done {d} rounds");
             }
         });
-        let barrier = SpinBarrier::new();
+        let barrier = TeamBarrier::new();
         std::thread::scope(|scope| {
             let late = scope.spawn(|| {
                 let _poison = PoisonOnPanic(&barrier);

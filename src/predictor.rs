@@ -134,32 +134,18 @@ impl Predictor {
     ) -> Result<Self> {
         if backend != BackendChoice::Cpu {
             let default = CpuOptions::default();
-            if cpu.denoiser_weights != default.denoiser_weights {
-                return Err(Error::arg(
+            // The CPU executor's options, where one is not its default: its flag and what it asks.
+            let cpu_only = [
+                (
+                    cpu.denoiser_weights != default.denoiser_weights,
                     "denoiser-weights",
-                    format!(
-                        "{} denoiser weights are an option of the CPU backend; choose backend cpu (got {backend:?})",
-                        cpu.denoiser_weights
-                    ),
-                ));
-            }
-            if cpu.encoder_convs != default.encoder_convs {
-                return Err(Error::arg(
-                    "encoder-convs",
-                    format!(
-                        "{} encoder convolutions are an option of the CPU backend; choose backend cpu (got {backend:?})",
-                        cpu.encoder_convs
-                    ),
-                ));
-            }
-            if cpu.denoise_split != default.denoise_split {
-                return Err(Error::arg(
-                    "denoise-split",
-                    format!(
-                        "denoising split `{}` is an option of the CPU backend; choose backend cpu (got {backend:?})",
-                        cpu.denoise_split
-                    ),
-                ));
+                    format!("{} denoiser weights are", cpu.denoiser_weights),
+                ),
+                (cpu.encoder_convs != default.encoder_convs, "encoder-convs", format!("{} encoder convolutions are", cpu.encoder_convs)),
+                (cpu.denoise_split != default.denoise_split, "denoise-split", format!("denoising split `{}` is", cpu.denoise_split)),
+            ];
+            if let Some((_, flag, what)) = cpu_only.into_iter().find(|(set, ..)| *set) {
+                return Err(Error::arg(flag, format!("{what} an option of the CPU backend; choose backend cpu (got {backend:?})")));
             }
         }
         if max_samples == 0 {
