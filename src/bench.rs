@@ -225,19 +225,19 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
         return Err(crate::error::Error::arg("denoiser-weights", "expected at least one of f32, f16"));
     }
     if let Some(b) = opts.backends.iter().find(|&&b| precisions(opts, b).is_empty()) {
-        return Err(crate::error::Error::arg("denoiser-weights", format!("{b:?} runs f32 denoiser weights only (f16 is a cpu option)")));
+        return Err(crate::error::Error::arg("denoiser-weights", format!("{b} runs f32 denoiser weights only (f16 is a cpu option)")));
     }
     if opts.denoise_splits.is_empty() {
         return Err(crate::error::Error::arg("denoise-split", "expected at least one of auto, team, rows"));
     }
     if let Some(b) = opts.backends.iter().find(|&&b| splits(opts, b).is_empty()) {
-        return Err(crate::error::Error::arg("denoise-split", format!("{b:?} runs the auto split only (team and rows are cpu options)")));
+        return Err(crate::error::Error::arg("denoise-split", format!("{b} runs the auto split only (team and rows are cpu options)")));
     }
     if opts.encoder_convs != ConvAlgorithm::default() {
         if let Some(b) = opts.backends.iter().find(|&&b| b != BackendChoice::Cpu) {
             return Err(crate::error::Error::arg(
                 "encoder-convs",
-                format!("{b:?} runs its own convolutions ({} is a cpu option)", opts.encoder_convs),
+                format!("{b} runs its own convolutions ({} is a cpu option)", opts.encoder_convs),
             ));
         }
     }
@@ -277,6 +277,15 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
                         if opts.peer_compile && (opts.peer_compile_samples.is_empty() || opts.peer_compile_samples.contains(&k)) {
                             peer.push(run_peer(python, &weights_file, k, n, opts, "compile"));
                         }
+                        for t in peer.iter().filter(|t| t.error.is_some()) {
+                            bar.suspend(|| {
+                                eprintln!(
+                                    "warning: PyTorch {} peer, {preset}, K = {k}, {n} steps: {}",
+                                    t.mode,
+                                    t.error.as_deref().unwrap_or_default()
+                                )
+                            });
+                        }
                         for row in &mut rows[first..] {
                             row.peer = peer.clone();
                         }
@@ -296,7 +305,14 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     Ok(rows)
 }
 
-/// The rows as a markdown table.
+/// Whether a row ran on a real GPU: a `gpu` row whose adapter is GPU hardware, as
+/// `gpu::device::is_real_gpu` has it (the backend's name ends with the adapter's `(backend,
+/// device type)`, `Gpu::describe`).
+pub fn on_real_gpu(row: &BenchRow) -> bool {
+    row.backend.starts_with("gpu") && ["DiscreteGpu))", "IntegratedGpu))", "VirtualGpu))"].iter().any(|t| row.backend.ends_with(t))
+}
+
+/// The rows as a markdown table; a failed peer run is listed under it.
 pub fn markdown(rows: &[BenchRow]) -> String {
     let mut s = String::from(
         "| backend | preset | K | steps | p50 (ms) | p99 (ms) | max (ms) | encoder p50 (ms) | denoise p50 (ms) | GFLOP / prediction | GFLOP/s | encoder GFLOP/s | PyTorch eager p50 (ms) | ours / eager | torch.compile p50 (ms) | ours / compile |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
@@ -324,6 +340,19 @@ pub fn markdown(rows: &[BenchRow]) -> String {
             r.gflops_per_s,
             r.encoder_gflops_per_s
         );
+    }
+    for r in rows {
+        for t in r.peer.iter().filter(|t| t.error.is_some()) {
+            s += &format!(
+                "\nPyTorch {} peer of `{}`, {}, K = {}, {} steps failed: {}\n",
+                t.mode,
+                r.backend,
+                r.preset,
+                r.samples,
+                r.steps,
+                t.error.as_deref().unwrap_or_default()
+            );
+        }
     }
     s
 }

@@ -87,6 +87,11 @@ pub struct TrajNorm {
     pub max: [f32; 2],
 }
 
+/// The largest waypoint delta, in metres, a `traj_norm` bound may name: far beyond any vehicle's
+/// motion between waypoints (the presets' bounds are 2–3 m), and far below where mapping the
+/// sampler's `[-1, 1]` back to metres and summing the deltas could overflow f32.
+pub const TRAJ_NORM_MAX_M: f32 = 1000.0;
+
 /// Which BEV channels the network sees: the paper's input-modality ablation (L: LiDAR intensity,
 /// height and density; M: the map route; H: the ego's history). The others are zero, in
 /// training as in inference; the model builder zeroes their stem weights, which is the same map.
@@ -237,8 +242,7 @@ impl ModelConfig {
 
     /// Parses the JSON stored in a weights file's metadata and validates it.
     pub fn from_json(json: &str) -> Result<Self, Error> {
-        let cfg: ModelConfig =
-            serde_json::from_str(json).map_err(|e| Error::Config(format!("config metadata is not a valid ModelConfig: {e}")))?;
+        let cfg: ModelConfig = serde_json::from_str(json).map_err(|e| Error::Config(format!("not a valid ModelConfig: {e}")))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -281,8 +285,24 @@ impl ModelConfig {
         if self.bev.height == 0 || self.bev.width == 0 {
             return bad("bev.height/width", "positive sizes");
         }
-        if self.bev.resolution.is_nan() || self.bev.resolution <= 0.0 {
+        let b = &self.bev;
+        if !b.resolution.is_finite() || b.resolution <= 0.0 {
             return bad("bev.resolution", "a positive number of metres per pixel");
+        }
+        for (field, [lo, hi]) in [("bev.x_range", b.x_range), ("bev.y_range", b.y_range), ("bev.z_range", b.z_range)] {
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return bad(field, "[min, max] in metres with min < max");
+            }
+        }
+        if !b.density_saturation.is_finite() || b.density_saturation <= 1.0 {
+            return bad("bev.density_saturation", "a point count > 1 (the density channel is ln(n + 1) / ln(saturation))");
+        }
+        let longest = b.height.max(b.width) as f64 * b.resolution;
+        if !b.line_width_m.is_finite() || b.line_width_m < b.resolution || b.line_width_m > longest {
+            return bad(
+                "bev.line_width_m",
+                &format!("a corridor width in metres from one pixel ({} m) to the grid's extent ({longest} m)", b.resolution),
+            );
         }
         if e.in_channels != 5 {
             return bad("encoder.in_channels", "5 (intensity, height, density, route, history)");
@@ -335,8 +355,10 @@ impl ModelConfig {
             return bad("schedule.clip_sample_range", "a positive number");
         }
         for d in 0..2 {
-            if self.traj_norm.max[d].is_nan() || self.traj_norm.min[d].is_nan() || self.traj_norm.max[d] <= self.traj_norm.min[d] {
-                return bad("traj_norm", "max > min in both dimensions");
+            let (lo, hi) = (self.traj_norm.min[d], self.traj_norm.max[d]);
+            let metres = |v: f32| v.is_finite() && v.abs() <= TRAJ_NORM_MAX_M;
+            if !(metres(lo) && metres(hi) && lo < hi) {
+                return bad("traj_norm", &format!("max > min in both dimensions, in metres within ±{TRAJ_NORM_MAX_M}"));
             }
         }
         if let Some(m) = &self.mtp {

@@ -20,6 +20,10 @@ pub enum Error {
     /// A caller-supplied argument is out of range (K, steps, seed...).
     #[error("argument {name}: {what}")]
     Arg { name: &'static str, what: String },
+    /// A prediction came out non-finite: weights whose values, though finite, overflow f32
+    /// through the network (the input and the config are checked before it runs).
+    #[error("prediction: {0}")]
+    NonFinite(String),
     /// The GPU backend failed (no adapter, shader or pipeline error, lost device, limits).
     #[error("gpu: {0}")]
     Gpu(String),

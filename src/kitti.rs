@@ -41,6 +41,12 @@ pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
                 format!("point {i} (byte offset {}) has a non-finite value {p:?}: expected finite x, y, z, reflectance", i * 16),
             ));
         }
+        if !(0.0..=1.0).contains(&p[3]) {
+            return Err(Error::input(
+                path,
+                format!("point {i} (byte offset {}) has reflectance {}: expected KITTI's scale, 0 to 1", i * 16, p[3]),
+            ));
+        }
         pts.push(p);
     }
     Ok(pts)

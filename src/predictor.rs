@@ -32,6 +32,29 @@ impl std::str::FromStr for BackendChoice {
     }
 }
 
+impl std::fmt::Display for BackendChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str(match self {
+            BackendChoice::Auto => "auto",
+            BackendChoice::Cpu => "cpu",
+            BackendChoice::Gpu => "gpu",
+        })
+    }
+}
+
+/// The most samples (K) one prediction may draw. Every executor sizes its buffers for K rows
+/// when it is built (the CPU path about 0.1 MB per row); the limit turns a mistyped K into an
+/// error instead of an allocation the machine cannot make.
+pub const MAX_SAMPLES: usize = 4096;
+
+/// Refuses a K outside `1..=MAX_SAMPLES`.
+fn check_samples(k: usize) -> Result<()> {
+    if !(1..=MAX_SAMPLES).contains(&k) {
+        return Err(Error::arg("samples", format!("expected K in 1..={MAX_SAMPLES}, got {k}")));
+    }
+    Ok(())
+}
+
 /// Per-prediction options. The default is the paper's: K = 5 samples, 10 steps, seed 0.
 #[derive(Clone, Debug)]
 pub struct PredictOptions {
@@ -79,6 +102,17 @@ pub struct Predictor {
     backend: Box<dyn Backend>,
 }
 
+/// Refuses a non-finite output value (the inputs were checked, so the weights overflowed).
+fn finite(values: &[f32], what: &str) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(Error::NonFinite(format!(
+            "{what}: value {i} is {}; the weights overflow f32 somewhere in the network (are they a trained checkpoint?)",
+            values[i]
+        ))),
+        None => Ok(()),
+    }
+}
+
 /// `[K, T, 2]` f32 → K trajectories of T waypoints.
 fn waypoints(flat: &[f32], t: usize) -> Vec<Vec<[f64; 2]>> {
     flat.chunks(t * 2).map(|s| s.chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect()).collect()
@@ -108,7 +142,7 @@ impl Predictor {
     pub fn load_with(path: &Path, preset: Option<&str>, backend: BackendChoice, max_samples: usize, cpu: CpuOptions) -> Result<Self> {
         let file = TensorFile::open(path)?;
         let config = file.config(preset)?;
-        let trained = file.trained();
+        let trained = file.trained()?;
         Self::from_source_with(config, &WeightSource::file(file), trained, backend, max_samples, cpu)
     }
 
@@ -145,12 +179,10 @@ impl Predictor {
                 (cpu.denoise_split != default.denoise_split, "denoise-split", format!("denoising split `{}` is", cpu.denoise_split)),
             ];
             if let Some((_, flag, what)) = cpu_only.into_iter().find(|(set, ..)| *set) {
-                return Err(Error::arg(flag, format!("{what} an option of the CPU backend; choose backend cpu (got {backend:?})")));
+                return Err(Error::arg(flag, format!("{what} an option of the CPU backend; choose backend cpu (got {backend})")));
             }
         }
-        if max_samples == 0 {
-            return Err(Error::arg("samples", "K must be at least 1"));
-        }
+        check_samples(max_samples)?;
         let plan = model::build(&config, source)?;
         let schedule = Schedule::new(&config.schedule);
         // The MTP head always fills its M rows; requests then keep the K most probable.
@@ -174,6 +206,21 @@ impl Predictor {
         self.backend.name()
     }
 
+    /// Refuses, before any work, what [`Predictor::predict`] would refuse of these K and steps:
+    /// K outside `1..=` the samples this predictor was built for (the MTP baseline: its modes),
+    /// or a step count the schedule does not allow.
+    pub fn check(&self, samples: usize, steps: usize) -> Result<()> {
+        check_samples(samples)?;
+        if samples > self.backend.max_rows() {
+            let what = if self.is_mtp() { "the MTP baseline predicts" } else { "this predictor was built for at most" };
+            return Err(Error::arg("samples", format!("{what} {} samples, asked for K = {samples}", self.backend.max_rows())));
+        }
+        if !self.is_mtp() {
+            self.schedule.coefs(steps)?;
+        }
+        Ok(())
+    }
+
     /// Predicts `opts.samples` trajectories for one BEV raster `[5, H0, W0]`.
     pub fn predict(&mut self, bev: &[f32], opts: &PredictOptions) -> Result<Prediction> {
         let (h, w) = (self.config.bev.height, self.config.bev.width);
@@ -183,9 +230,7 @@ impl Predictor {
         if let Some(i) = bev.iter().position(|v| !v.is_finite()) {
             return Err(Error::arg("bev", format!("non-finite value at flat index {i}")));
         }
-        if opts.samples == 0 {
-            return Err(Error::arg("samples", "K must be at least 1"));
-        }
+        check_samples(opts.samples)?;
         if let Some(m) = &self.plan.mtp {
             return self.predict_mtp(bev, opts.samples, m.modes);
         }
@@ -195,6 +240,7 @@ impl Predictor {
         opts.noise.check(opts.samples, opts.steps)?;
         let req = Request { samples: opts.samples, coefs: &self.coefs.1, noise: &opts.noise };
         let raw = self.backend.predict(&self.plan, bev, &req)?;
+        finite(&raw.trajectories, "trajectories")?;
         let t = self.config.waypoints;
         Ok(Prediction {
             trajectories: waypoints(&raw.trajectories, t),
@@ -217,6 +263,7 @@ impl Predictor {
         }
         let req = Request { samples: modes, coefs: &[], noise: &Noise::Seeded(0) };
         let raw = self.backend.predict(&self.plan, bev, &req)?;
+        finite(&raw.trajectories, "trajectories")?;
         let logits = raw.mode_logits.as_deref().ok_or_else(|| Error::Gpu("the executor returned no mode logits".into()))?;
         let top = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
         let e: Vec<f64> = logits.iter().map(|&l| (l as f64 - top).exp()).collect();

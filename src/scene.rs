@@ -34,9 +34,39 @@ impl Scene {
     pub fn rasterize(&self, cfg: &BevConfig) -> Bev {
         bev::rasterize(cfg, &self.points, &self.history, &self.route)
     }
+
+    /// [`Scene::rasterize`], refusing a route (read from `route`) or a history of two or more
+    /// points (from `history`) that draws no pixel on the grid: points given in another frame
+    /// than the ego's (world or map coordinates), or far outside the raster, would otherwise
+    /// leave the channel empty and the prediction silently blind to it.
+    pub fn rasterize_checked(&self, cfg: &BevConfig, history: &Path, route: &Path) -> Result<Bev> {
+        let raster = self.rasterize(cfg);
+        let frame = format!(
+            "expected x,y in metres in the ego frame (x right, y forward), crossing the grid x in [{}, {}), y in [{}, {})",
+            cfg.x_range[0], cfg.x_range[1], cfg.y_range[0], cfg.y_range[1]
+        );
+        let blank = |ch: usize| raster.channel(ch).iter().all(|&v| v == 0.0);
+        if blank(bev::CH_ROUTE) {
+            return Err(Error::input(route, format!("the route draws no pixel on the grid: {frame}")));
+        }
+        if self.history.len() >= 2 && blank(bev::CH_HISTORY) {
+            return Err(Error::input(history, format!("the history draws no pixel on the grid: {frame}")));
+        }
+        Ok(raster)
+    }
 }
 
-/// Reads the tensor `bev` `[5, H, W]` of a raster file written by `topodiffuser bev`.
+/// Reads the tensor `bev` `[5, H, W]` of a raster file written by `topodiffuser bev`, refusing
+/// values outside the rasteriser's range, 0 to 1 in every channel.
 pub fn read_bev_file(path: &Path, cfg: &BevConfig) -> Result<Vec<f32>> {
-    TensorFile::open(path)?.f32("bev", &[5, cfg.height, cfg.width])
+    let data = TensorFile::open(path)?.f32("bev", &[5, cfg.height, cfg.width])?;
+    if let Some(i) = data.iter().position(|v| !(0.0..=1.0).contains(v)) {
+        let plane = cfg.height * cfg.width;
+        let (ch, at) = (i / plane, i % plane);
+        return Err(Error::input(
+            path,
+            format!("tensor `bev`: channel {ch}, row {}, column {} is {}: expected 0 to 1", at / cfg.width, at % cfg.width, data[i]),
+        ));
+    }
+    Ok(data)
 }

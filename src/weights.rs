@@ -143,10 +143,20 @@ impl TensorFile {
     }
 
     fn stored_config(&self, preset: Option<&str>) -> Result<ModelConfig> {
+        // The config's own error, under this file's name and the metadata key.
+        let parse = |json: &str| {
+            ModelConfig::from_json(json).map_err(|e| {
+                let what = match e {
+                    Error::Config(what) => what,
+                    other => other.to_string(),
+                };
+                Error::input(&self.path, format!("metadata `config`: {what}"))
+            })
+        };
         match (self.metadata.get(META_CONFIG), preset) {
-            (Some(json), None) => ModelConfig::from_json(json).map_err(|e| Error::input(&self.path, format!("metadata `config`: {e}"))),
+            (Some(json), None) => parse(json),
             (Some(json), Some(p)) => {
-                let stored = ModelConfig::from_json(json).map_err(|e| Error::input(&self.path, format!("metadata `config`: {e}")))?;
+                let stored = parse(json)?;
                 let wanted = ModelConfig::preset(p)?;
                 if stored != wanted {
                     return Err(Error::input(
@@ -167,10 +177,16 @@ impl TensorFile {
         }
     }
 
-    /// Whether the file says it holds trained weights. Files without the key (upstream
-    /// checkpoints) are taken as trained.
-    pub fn trained(&self) -> bool {
-        self.metadata.get(META_TRAINED).map(|v| v != "false").unwrap_or(true)
+    /// Whether the file says it holds trained weights (`"true"` or `"false"`). Files without the
+    /// key (upstream checkpoints) are taken as trained.
+    pub fn trained(&self) -> Result<bool> {
+        match self.metadata.get(META_TRAINED).map(String::as_str) {
+            None | Some("true") => Ok(true),
+            Some("false") => Ok(false),
+            Some(other) => {
+                Err(Error::input(&self.path, format!("metadata `{META_TRAINED}`: expected \"true\" or \"false\", got {other:?}")))
+            }
+        }
     }
 }
 

@@ -151,16 +151,9 @@ fn malformed_safetensors_header_is_refused() {
 #[test]
 fn weights_without_config_need_a_preset() {
     // A file with the right tensors but no metadata, like a converted upstream checkpoint.
-    let bytes = std::fs::read(weights()).unwrap();
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let mut header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
-    header.as_object_mut().unwrap().remove("__metadata__");
-    let mut h = serde_json::to_vec(&header).unwrap();
-    h.resize(h.len().div_ceil(8) * 8, b' ');
-    let mut out = (h.len() as u64).to_le_bytes().to_vec();
-    out.extend(h);
-    out.extend(&bytes[8 + n..]);
-    let bare = write("bare.safetensors", &out);
+    let bare = with_header("bare.safetensors", |h| {
+        h.as_object_mut().unwrap().remove("__metadata__");
+    });
     fails_naming(predict(&good(), &bare, &[]), &["bare.safetensors", "--preset"]);
     let (ok, err) = predict(&good(), &bare, &["--preset", "compact", "--steps", "2", "--samples", "1"]);
     assert!(ok, "{err}");
@@ -232,7 +225,171 @@ fn an_unknown_or_misplaced_cpu_option_is_refused() {
     };
     fails_naming(bench(&["--backends", "gpu", "--denoiser-weights", "f16"]), &["denoiser-weights", "f16", "cpu"]);
     fails_naming(bench(&["--denoiser-weights", "f32,bf16"]), &["denoiser-weights", "bf16"]);
-    fails_naming(bench(&["--backends", "cpu,gpu", "--encoder-convs", "direct"]), &["encoder-convs", "Gpu", "cpu"]);
+    fails_naming(bench(&["--backends", "cpu,gpu", "--encoder-convs", "direct"]), &["encoder-convs", "gpu runs", "cpu"]);
     fails_naming(bench(&["--denoise-split", "auto,bogus"]), &["denoise-split", "bogus"]);
-    fails_naming(bench(&["--backends", "gpu", "--denoise-split", "rows"]), &["denoise-split", "Gpu", "cpu"]);
+    fails_naming(bench(&["--backends", "gpu", "--denoise-split", "rows"]), &["denoise-split", "gpu runs", "cpu"]);
+    // The default backend is auto: the message names it as the flag does.
+    fails_naming(predict(&good(), weights(), &["--denoiser-weights", "f16"]), &["denoiser-weights", "choose backend cpu (got auto)"]);
+}
+
+/// Runs a subcommand and returns (success, stdout, stderr), asserting it did not panic.
+fn run(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(BIN).args(args).output().unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr).to_string());
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    (out.status.success(), stdout, stderr)
+}
+
+#[test]
+fn a_closed_stdout_ends_the_command_quietly() {
+    // `topodiffuser predict ... | head -1`: the reader is gone before the lines are written.
+    let mut child = Command::new(BIN)
+        .args(["predict", "--samples", "4", "--steps", "2", "--backend", "cpu", "--weights"])
+        .arg(weights())
+        .arg("--scan")
+        .arg(good().scan)
+        .arg("--history")
+        .arg(good().history)
+        .arg("--route")
+        .arg(good().route)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && stderr.is_empty(), "exit {:?}, stderr: {stderr}", out.status);
+}
+
+#[test]
+fn samples_beyond_the_limit_and_negative_numbers_are_refused() {
+    let limit = topodiffuser::predictor::MAX_SAMPLES.to_string();
+    let over = (topodiffuser::predictor::MAX_SAMPLES + 1).to_string();
+    fails_naming(predict(&good(), weights(), &["--samples", &over]), &["samples", &limit, &over]);
+    fails_naming(predict(&good(), weights(), &["--samples", "1000000000000"]), &["samples", &limit]);
+    fails_naming(predict(&good(), weights(), &["--steps", "-1"]), &["invalid value '-1'", "--steps"]);
+    fails_naming(predict(&good(), weights(), &["--samples", "-3"]), &["invalid value '-3'", "--samples"]);
+}
+
+#[test]
+fn a_route_or_history_off_the_grid_is_refused() {
+    // World coordinates where the ego frame's are expected: nothing lands on the raster.
+    let far = write("far_route.csv", b"x,y\n4000.0,9000.0\n4010.0,9040.0\n");
+    fails_naming(predict(&Inputs { route: far.clone(), ..good() }, weights(), &[]), &["far_route.csv", "no pixel", "ego frame"]);
+    let far_history = write("far_history.csv", b"x,y\n4000.0,9000.0\n4010.0,9040.0\n");
+    fails_naming(predict(&Inputs { history: far_history, ..good() }, weights(), &[]), &["far_history.csv", "no pixel", "ego frame"]);
+    // A route that only crosses the grid, both ends outside it, is a route.
+    let crossing = write("crossing_route.csv", b"x,y\n0.0,-100.0\n0.0,100.0\n");
+    let (ok, err) = predict(&Inputs { route: crossing, ..good() }, weights(), &["--samples", "1", "--steps", "2"]);
+    assert!(ok, "{err}");
+}
+
+#[test]
+fn reflectance_and_raster_values_out_of_range_are_refused() {
+    let mut bytes = std::fs::read(good().scan).unwrap();
+    bytes[16 * 7 + 12..16 * 7 + 16].copy_from_slice(&37.0f32.to_le_bytes());
+    let scan = write("reflectance_255_scale.bin", &bytes);
+    fails_naming(predict(&Inputs { scan, ..good() }, weights(), &[]), &["reflectance_255_scale.bin", "point 7", "reflectance", "0 to 1"]);
+    let cfg = topodiffuser::ModelConfig::compact();
+    let mut bev = vec![0f32; 5 * cfg.bev.height * cfg.bev.width];
+    bev[3 * cfg.bev.height * cfg.bev.width + 5] = 1e30;
+    let path = tmp("bev_out_of_range.safetensors");
+    topodiffuser::weights::write_f32(&path, &[("bev".into(), vec![5, cfg.bev.height, cfg.bev.width], bev)], Default::default()).unwrap();
+    let out = run(&["predict", "--weights", weights().to_str().unwrap(), "--bev", path.to_str().unwrap()]);
+    fails_naming((out.0, out.2), &["bev_out_of_range", "channel 3", "column 5", "0 to 1"]);
+}
+
+/// The untrained checkpoint with its safetensors header (parsed) changed by `edit`, written as
+/// `name`.
+fn with_header(name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
+    let bytes = std::fs::read(weights()).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    edit(&mut header);
+    let mut h = serde_json::to_vec(&header).unwrap();
+    h.resize(h.len().div_ceil(8) * 8, b' ');
+    let mut out = (h.len() as u64).to_le_bytes().to_vec();
+    out.extend(h);
+    out.extend(&bytes[8 + n..]);
+    write(name, &out)
+}
+
+/// [`with_header`] with the metadata map changed by `edit`.
+fn with_metadata(name: &str, edit: impl FnOnce(&mut serde_json::Map<String, serde_json::Value>)) -> PathBuf {
+    with_header(name, |h| edit(h["__metadata__"].as_object_mut().unwrap()))
+}
+
+/// [`with_metadata`] with one field of the config (a JSON pointer) set to `value`.
+fn with_config(name: &str, pointer: &str, value: serde_json::Value) -> PathBuf {
+    with_metadata(name, |m| {
+        let mut cfg: serde_json::Value = serde_json::from_str(m["config"].as_str().unwrap()).unwrap();
+        *cfg.pointer_mut(pointer).unwrap() = value;
+        m.insert("config".into(), cfg.to_string().into());
+    })
+}
+
+#[test]
+fn config_metadata_out_of_range_is_refused_before_it_runs() {
+    use serde_json::json;
+    for (name, pointer, value, field) in [
+        ("wide_lines.safetensors", "/bev/line_width_m", json!(1e9), "bev.line_width_m"),
+        ("huge_norm.safetensors", "/traj_norm/max", json!([1e38, 1e38]), "traj_norm"),
+        ("reversed_x.safetensors", "/bev/x_range", json!([32.0, -32.0]), "bev.x_range"),
+        ("flat_density.safetensors", "/bev/density_saturation", json!(0.0), "bev.density_saturation"),
+    ] {
+        fails_naming(predict(&good(), &with_config(name, pointer, value), &[]), &[name, "metadata `config`", field]);
+    }
+    let maybe = with_metadata("maybe_trained.safetensors", |m| {
+        m.insert("trained".into(), "maybe".into());
+    });
+    fails_naming(predict(&good(), &maybe, &[]), &["maybe_trained.safetensors", "trained", "\"maybe\""]);
+    let not_json = with_metadata("config_not_json.safetensors", |m| {
+        m.insert("config".into(), "{1: 2}".into());
+    });
+    let (ok, err) = predict(&good(), &not_json, &[]);
+    fails_naming((ok, err.clone()), &["config_not_json.safetensors", "metadata `config`: not a valid ModelConfig"]);
+    assert!(!err.contains("config: config"), "the prefix is repeated: {err}");
+}
+
+#[test]
+fn eval_refuses_its_arguments_before_it_runs() {
+    let w = weights().to_str().unwrap().to_string();
+    let data = root().join("data/examples/kitti-sim");
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["eval", "--weights", &w, "--data", data.to_str().unwrap(), "--backend", "cpu"];
+        args.extend(extra);
+        run(&args)
+    };
+    for (extra, needles) in [
+        (&["--ablate-steps", "5,0"][..], &["steps", "1..=100", "got 0"][..]),
+        (&["--ablate-samples", "0"], &["samples", "got 0"]),
+        (&["--max-scenes", "0"], &["max-scenes"]),
+        (&["--sequences", ","], &["sequences", "list"]),
+    ] {
+        let (ok, stdout, stderr) = eval(extra);
+        assert!(stdout.is_empty(), "{extra:?}: ran before refusing: {stdout}");
+        fails_naming((ok, stderr), needles);
+    }
+}
+
+#[test]
+fn bench_and_dataset_refuse_empty_or_meaningless_settings() {
+    for (args, needles) in [
+        (&["bench", "--samples", ""][..], &["samples", "list"][..]),
+        (&["bench", "--backends", ","], &["backends", "list"]),
+        (&["bench", "--iters", "0"], &["iters", "at least 1"]),
+        (&["bench", "--peer-compile"], &["peer-compile", "--peer"]),
+        (&["dataset", "--out", "/nonexistent-dir/never", "--stride", "0"], &["stride", "at least 1"]),
+    ] {
+        let (ok, _, stderr) = run(args);
+        fails_naming((ok, stderr), needles);
+    }
+}
+
+#[test]
+fn figures_must_be_png() {
+    let jpg = tmp("figure.jpg");
+    fails_naming(predict(&good(), weights(), &["--png", jpg.to_str().unwrap()]), &["figure.jpg", ".png"]);
+    assert!(!jpg.exists());
 }

@@ -13,6 +13,31 @@ use topodiffuser::{
     PredictOptions, Predictor, Result,
 };
 
+/// Writes to stdout, returning an error instead of panicking as `print!` does when stdout is
+/// gone: a closed pipe (`topodiffuser predict ... | head -1`) then ends the command quietly
+/// ([`main`]).
+macro_rules! say {
+    ($($arg:tt)*) => {
+        write_stdout(format_args!($($arg)*))?
+    };
+}
+
+/// [`say!`] with a newline.
+macro_rules! sayln {
+    ($($arg:tt)*) => {
+        write_stdout(format_args!("{}\n", format_args!($($arg)*)))?
+    };
+}
+
+fn write_stdout(args: std::fmt::Arguments) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    out.write_fmt(args).and_then(|()| out.flush()).map_err(|e| Error::io(STDOUT, e))
+}
+
+/// The name [`write_stdout`]'s errors carry.
+const STDOUT: &str = "stdout";
+
 /// TopoDiffuser: multi-modal trajectory prediction from LiDAR, history and a topometric route.
 #[derive(Parser)]
 #[command(version, about)]
@@ -24,20 +49,28 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Predict the example scenes shipped in data/ with the shipped weights: metrics and figures.
+    #[command(allow_negative_numbers = true)]
     Demo(DemoArgs),
     /// Predict K trajectories for one scene.
+    #[command(allow_negative_numbers = true)]
     Predict(PredictArgs),
     /// Rasterise a scene into the 5-channel BEV and write it as safetensors (tensor `bev`).
+    #[command(allow_negative_numbers = true)]
     Bev(BevArgs),
     /// Write a randomly initialised (untrained) checkpoint for a preset.
+    #[command(allow_negative_numbers = true)]
     Init(InitArgs),
     /// Simulate LiDAR and routes around the real KITTI trajectories and write a training/test dataset.
+    #[command(allow_negative_numbers = true)]
     Dataset(DatasetArgs),
     /// Compare simulated scans of KITTI 07 frames 0-4 with the real ones (statistics and a density PNG).
+    #[command(allow_negative_numbers = true)]
     Realism(RealismArgs),
     /// Latency of full predictions for backend x preset x K x steps (p50, p99, max, split, GFLOP/s).
+    #[command(allow_negative_numbers = true)]
     Bench(BenchArgs),
     /// Print the paper's Table I (FDE, minADE, HitRate, HD, time) on a dataset's test sequences.
+    #[command(allow_negative_numbers = true)]
     Eval(EvalArgs),
 }
 
@@ -58,7 +91,7 @@ struct DatasetArgs {
     /// World, LiDAR and route seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Keep every N-th sample (a small subset for tests).
+    /// Keep every N-th sample (a small subset for tests); at least 1.
     #[arg(long, default_value_t = 1)]
     stride: usize,
     /// At most this many samples per sequence.
@@ -83,8 +116,8 @@ struct BenchArgs {
     /// (direct needs --backends cpu).
     #[arg(long, default_value = "winograd")]
     encoder_convs: String,
-    /// Comma-separated ways the CPU backend's two cores share the denoising loop, each its own
-    /// rows: auto, team, rows. Other backends run auto only.
+    /// Comma-separated ways the CPU backend's two denoising threads share the loop, each its
+    /// own rows: auto, team, rows. Other backends run auto only.
     #[arg(long, default_value = "auto")]
     denoise_split: String,
     /// Comma-separated presets.
@@ -99,7 +132,7 @@ struct BenchArgs {
     /// Untimed predictions per configuration.
     #[arg(long, default_value_t = 2)]
     warmup: usize,
-    /// Timed predictions per configuration.
+    /// Timed predictions per configuration (at least 1).
     #[arg(long, default_value_t = 20)]
     iters: usize,
     /// Write the rows as JSON.
@@ -126,9 +159,10 @@ struct RealismArgs {
     /// Folder with `poses/07.txt` and `velodyne/07/00000[0-4].bin`.
     #[arg(long, default_value = "data/kitti")]
     kitti: PathBuf,
+    /// Seed of the simulated world and LiDAR.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Write the real | simulated BEV density of frame 0 (paper grid) here.
+    /// Write the real | simulated BEV density of frame 0 (paper grid) here (PNG).
     #[arg(long)]
     png: Option<PathBuf>,
 }
@@ -191,8 +225,8 @@ struct SamplingArgs {
     /// --backend cpu.
     #[arg(long, default_value = "winograd")]
     encoder_convs: String,
-    /// How the CPU backend's two cores share the denoising loop: auto (as a team for small K, by
-    /// rows above), team or rows; the same numbers every way, only the time differs; team and
+    /// How the CPU backend's two denoising threads share the loop: auto (as a team for small K,
+    /// by rows above), team or rows; the same numbers every way, only the time differs; team and
     /// rows need --backend cpu.
     #[arg(long, default_value = "auto")]
     denoise_split: String,
@@ -243,7 +277,7 @@ struct PredictArgs {
     /// Write the trajectories, backend and per-stage timing as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
-    /// Draw the BEV with the route (blue), history and predictions (green) as PNG.
+    /// Draw the BEV with the route (blue), the history (orange) and the predictions (green) as PNG.
     #[arg(long)]
     png: Option<PathBuf>,
 }
@@ -283,8 +317,10 @@ struct InitArgs {
     /// paper or compact.
     #[arg(long, default_value = "compact")]
     preset: String,
+    /// Seed of the random initialisation.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Output weights file (safetensors, config in metadata, marked untrained).
     #[arg(long)]
     out: PathBuf,
 }
@@ -303,10 +339,30 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        // The reader of our output went away (`| head`): it has what it wanted.
+        Err(Error::Io { path, source }) if path == Path::new(STDOUT) && source.kind() == std::io::ErrorKind::BrokenPipe => {
+            ExitCode::SUCCESS
+        }
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// The scene's raster on `cfg`'s grid, refusing a route or history that misses the grid.
+fn rasterize(s: &scene::Scene, a: &SceneArgs, cfg: &ModelConfig) -> Result<topodiffuser::bev::Bev> {
+    match (&a.history, &a.route) {
+        (Some(h), Some(r)) => s.rasterize_checked(&cfg.bev, h, r),
+        _ => Err(Error::arg("scene", "give --scan, --history and --route (or --bev)")),
+    }
+}
+
+/// Refuses an image path whose extension is not `.png` (the figures are PNG).
+fn png_path(path: &Path) -> Result<()> {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some(e) if e.eq_ignore_ascii_case("png") => Ok(()),
+        _ => Err(Error::input(path, "figures are written as PNG: expected a file name ending in .png")),
     }
 }
 
@@ -324,8 +380,8 @@ fn config_of(weights_path: &Path, preset: Option<&str>) -> Result<ModelConfig> {
 
 fn predict(a: PredictArgs) -> Result<()> {
     let backend: BackendChoice = a.sampling.backend.parse()?;
-    if a.sampling.samples == 0 {
-        return Err(Error::arg("--samples", "K must be at least 1"));
+    if let Some(path) = &a.png {
+        png_path(path)?;
     }
     let mut predictor = Predictor::load_with(&a.weights, a.preset.as_deref(), backend, a.sampling.samples, a.sampling.cpu_options()?)?;
     let cfg = predictor.config.clone();
@@ -333,7 +389,7 @@ fn predict(a: PredictArgs) -> Result<()> {
         Some(path) => (scene::read_bev_file(path, &cfg.bev)?, None),
         None => {
             let s = load_scene(&a.scene)?;
-            (s.rasterize(&cfg.bev).data, Some(s))
+            (rasterize(&s, &a.scene, &cfg)?.data, Some(s))
         }
     };
     let noise = match &a.noise {
@@ -344,16 +400,16 @@ fn predict(a: PredictArgs) -> Result<()> {
     let out = predictor.predict(&bev, &opts)?;
 
     let label = if predictor.trained { "trained" } else { "UNTRAINED (random-initialised weights: these are not predictions)" };
-    println!("weights: {} [{label}], preset {}, backend {}", a.weights.display(), cfg.name, out.backend);
+    sayln!("weights: {} [{label}], preset {}, backend {}", a.weights.display(), cfg.name, out.backend);
     for (k, traj) in out.trajectories.iter().enumerate() {
         let end = traj.last().unwrap();
         match &out.mode_probs {
-            Some(p) => println!("  mode {k} (p = {:.3}): end point ({:+.2}, {:+.2}) m", p[k], end[0], end[1]),
-            None => println!("  sample {k}: end point ({:+.2}, {:+.2}) m", end[0], end[1]),
+            Some(p) => sayln!("  mode {k} (p = {:.3}): end point ({:+.2}, {:+.2}) m", p[k], end[0], end[1]),
+            None => sayln!("  sample {k}: end point ({:+.2}, {:+.2}) m", end[0], end[1]),
         }
     }
     let stage = if predictor.is_mtp() { "MTP head".to_string() } else { format!("denoising ({} steps)", a.sampling.steps) };
-    println!(
+    sayln!(
         "  time: encoder {:.1} ms, {stage} {:.1} ms, total {:.1} ms",
         out.times.encoder_s * 1e3,
         out.times.denoise_s * 1e3,
@@ -394,17 +450,19 @@ fn predict(a: PredictArgs) -> Result<()> {
 
 fn demo(a: DemoArgs) -> Result<()> {
     let mut predictor = Predictor::load_with(&a.weights, None, a.sampling.backend.parse()?, a.sampling.samples, a.sampling.cpu_options()?)?;
+    predictor.check(a.sampling.samples, a.sampling.steps)?;
     let data = topodiffuser::dataset::DatasetReader::open(&a.data)?;
     let cfg = predictor.config.clone();
+    same_grid(&a.weights, &cfg, &a.data, &data.config)?;
     let label = if predictor.trained { "trained" } else { "UNTRAINED: random weights, not predictions" };
-    println!(
+    sayln!(
         "weights {} ({label}), backend {}, K = {}, N = {} steps",
         a.weights.display(),
         predictor.backend_name(),
         a.sampling.samples,
         a.sampling.steps
     );
-    println!("| scene | kind | minADE (m) | minFDE (m) | hit (2 m) | HD (m) | time |\n|---|---|---|---|---|---|---|");
+    sayln!("| scene | kind | minADE (m) | minFDE (m) | hit (2 m) | HD (m) | time |\n|---|---|---|---|---|---|---|");
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
     for seq in &data.sequences {
         for r in data.records(seq)? {
@@ -413,7 +471,7 @@ fn demo(a: DemoArgs) -> Result<()> {
             let out = predictor.predict(&bev, &opts)?;
             let m = metrics::scene_metrics(&out.trajectories, &r.future, &metrics::MetricOptions::paper())?;
             let kind = r.kind.as_deref().unwrap_or("");
-            println!(
+            sayln!(
                 "| {} | {kind} | {:.2} | {:.2} | {} | {:.2} | {:.0} ms |",
                 r.id,
                 m.ade,
@@ -427,7 +485,24 @@ fn demo(a: DemoArgs) -> Result<()> {
             viz::save_png(&img, a.out.join(format!("{}.png", r.id)))?;
         }
     }
-    println!("figures in {} (route blue, history orange, ground truth red, predictions green)", a.out.display());
+    sayln!("figures in {} (route blue, history orange, ground truth red, predictions green)", a.out.display());
+    Ok(())
+}
+
+/// Refuses weights whose raster grid is not the dataset's (the rasters are stored on its grid).
+fn same_grid(weights: &Path, cfg: &ModelConfig, data: &Path, data_cfg: &ModelConfig) -> Result<()> {
+    if cfg.bev != data_cfg.bev {
+        let grid = |c: &ModelConfig| format!("preset {}, {} × {} at {} m", c.name, c.bev.height, c.bev.width, c.bev.resolution);
+        return Err(Error::input(
+            weights,
+            format!(
+                "its raster grid ({}) is not that of the dataset {} ({}): use weights and data of one preset",
+                grid(cfg),
+                data.display(),
+                grid(data_cfg)
+            ),
+        ));
+    }
     Ok(())
 }
 
@@ -437,11 +512,11 @@ fn bev(a: BevArgs) -> Result<()> {
         None => ModelConfig::preset(&a.preset)?,
     };
     let s = load_scene(&a.scene)?;
-    let raster = s.rasterize(&cfg.bev);
+    let raster = rasterize(&s, &a.scene, &cfg)?;
     let meta = HashMap::from([("format".to_string(), "topodiffuser-bev/1".to_string()), ("config".to_string(), cfg.to_json())]);
     ensure_parent(&a.out)?;
     weights::write_f32(&a.out, &[("bev".into(), vec![5, raster.height, raster.width], raster.data)], meta)?;
-    println!("wrote {} ([5, {}, {}], preset {})", a.out.display(), raster.height, raster.width, cfg.name);
+    sayln!("wrote {} ([5, {}, {}], preset {})", a.out.display(), raster.height, raster.width, cfg.name);
     Ok(())
 }
 
@@ -457,7 +532,7 @@ fn init(a: InitArgs) -> Result<()> {
     ]);
     ensure_parent(&a.out)?;
     weights::write_f32(&a.out, &src.drawn(), meta)?;
-    println!("wrote {} (preset {}, seed {}, UNTRAINED random weights)", a.out.display(), cfg.name, a.seed);
+    sayln!("wrote {} (preset {}, seed {}, UNTRAINED random weights)", a.out.display(), cfg.name, a.seed);
     Ok(())
 }
 
@@ -465,12 +540,24 @@ fn split_list(s: &str) -> Vec<String> {
     s.split(',').map(|x| x.trim().to_string()).filter(|x| !x.is_empty()).collect()
 }
 
+/// [`split_list`], refusing a list with no entry.
+fn nonempty_list(s: &str, flag: &'static str) -> Result<Vec<String>> {
+    let list = split_list(s);
+    if list.is_empty() {
+        return Err(Error::arg(flag, format!("expected a comma-separated list, got `{s}`")));
+    }
+    Ok(list)
+}
+
 fn dataset(a: DatasetArgs) -> Result<()> {
+    if a.stride == 0 {
+        return Err(Error::arg("stride", "expected at least 1 (keep every N-th sample)"));
+    }
     let opts = topodiffuser::dataset::DatasetOptions {
         out: a.out.clone(),
         kitti_dir: a.kitti,
         config: ModelConfig::preset(&a.preset)?,
-        sequences: split_list(&a.sequences),
+        sequences: nonempty_list(&a.sequences, "sequences")?,
         seed: a.seed,
         stride: a.stride,
         max_per_sequence: a.max_per_sequence,
@@ -479,15 +566,15 @@ fn dataset(a: DatasetArgs) -> Result<()> {
     };
     let start = std::time::Instant::now();
     let counts = topodiffuser::dataset::write(&opts)?;
-    println!("wrote {} in {:.0} s (preset {}, seed {})", a.out.display(), start.elapsed().as_secs_f64(), a.preset, a.seed);
+    sayln!("wrote {} in {:.0} s (preset {}, seed {})", a.out.display(), start.elapsed().as_secs_f64(), a.preset, a.seed);
     let paper: HashMap<&str, usize> = topodiffuser::dataset::PAPER_COUNTS.into_iter().collect();
     let train: usize = counts.iter().filter(|(s, _)| topodiffuser::dataset::TRAIN.contains(&s.as_str())).map(|(_, n)| n).sum();
-    println!("| sequence | samples | paper |\n|---|---|---|");
+    sayln!("| sequence | samples | paper |\n|---|---|---|");
     for (seq, n) in &counts {
         let p = paper.get(seq.as_str()).map_or("–".to_string(), |p| p.to_string());
-        println!("| {seq} | {n} | {p} |");
+        sayln!("| {seq} | {n} | {p} |");
     }
-    println!("| train (00, 02, 05, 07) | {train} | {} |", paper["train"]);
+    sayln!("| train (00, 02, 05, 07) | {train} | {} |", paper["train"]);
     Ok(())
 }
 
@@ -503,34 +590,50 @@ fn parse_split(s: &str) -> Result<DenoiseSplit> {
     s.parse().map_err(|e: String| Error::arg("denoise-split", e))
 }
 
+/// A non-empty comma-separated list of numbers.
 fn parse_list<T: std::str::FromStr>(s: &str, flag: &'static str) -> Result<Vec<T>> {
-    split_list(s).iter().map(|x| x.parse().map_err(|_| Error::arg(flag, format!("cannot parse `{x}`")))).collect()
+    nonempty_list(s, flag)?.iter().map(|x| x.parse().map_err(|_| Error::arg(flag, format!("cannot parse `{x}`")))).collect()
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
+    if a.iters == 0 {
+        return Err(Error::arg("iters", "expected at least 1 timed prediction per configuration"));
+    }
+    if a.peer.is_none() && (a.peer_compile || a.peer_compile_samples.is_some()) {
+        return Err(Error::arg("peer-compile", "times torch.compile beside the PyTorch peer: give --peer as well"));
+    }
+    if !a.peer_compile && a.peer_compile_samples.is_some() {
+        return Err(Error::arg("peer-compile-samples", "chooses the K values of --peer-compile: give --peer-compile as well"));
+    }
+    for path in [&a.json, &a.markdown].into_iter().flatten() {
+        ensure_parent(path)?;
+    }
     let opts = topodiffuser::bench::BenchOptions {
-        backends: split_list(&a.backends).iter().map(|b| b.parse()).collect::<Result<_>>()?,
-        denoiser_weights: split_list(&a.denoiser_weights).iter().map(|w| parse_precision(w)).collect::<Result<_>>()?,
+        backends: nonempty_list(&a.backends, "backends")?.iter().map(|b| b.parse()).collect::<Result<_>>()?,
+        denoiser_weights: nonempty_list(&a.denoiser_weights, "denoiser-weights")?
+            .iter()
+            .map(|w| parse_precision(w))
+            .collect::<Result<_>>()?,
         encoder_convs: parse_algorithm(&a.encoder_convs)?,
-        denoise_splits: split_list(&a.denoise_split).iter().map(|s| parse_split(s)).collect::<Result<_>>()?,
-        presets: split_list(&a.presets),
-        samples: parse_list(&a.samples, "--samples")?,
-        steps: parse_list(&a.steps, "--steps")?,
+        denoise_splits: nonempty_list(&a.denoise_split, "denoise-split")?.iter().map(|s| parse_split(s)).collect::<Result<_>>()?,
+        presets: nonempty_list(&a.presets, "presets")?,
+        samples: parse_list(&a.samples, "samples")?,
+        steps: parse_list(&a.steps, "steps")?,
         warmup: a.warmup,
-        iters: a.iters.max(1),
+        iters: a.iters,
         progress: true,
         peer: a.peer,
         peer_compile: a.peer_compile,
         peer_compile_samples: a
             .peer_compile_samples
             .as_deref()
-            .map(|l| parse_list(l, "--peer-compile-samples"))
+            .map(|l| parse_list(l, "peer-compile-samples"))
             .transpose()?
             .unwrap_or_default(),
     };
     let rows = topodiffuser::bench::run(&opts)?;
     let table = topodiffuser::bench::markdown(&rows);
-    print!("{table}");
+    say!("{table}");
     if let Some(p) = &a.json {
         write_file(p, serde_json::to_string_pretty(&rows).expect("json").as_bytes())?;
     }
@@ -549,7 +652,7 @@ fn bench(a: BenchArgs) -> Result<()> {
              as half floats, docs/PERFORMANCE.md; rows marked `denoising as a team` or `by rows`, from \
              `--denoise-split`, pin how the two cores share the denoising loop; a configuration's rows share one peer \
              run).\n\n\
-             **Real GPU: not measured on a real GPU.** `gpu` rows, if any, ran on the adapter named in the row.\n\n\
+             {gpu}\n\n\
              f32 peak of this machine: {peak} (`bench::fma_peak_gflops`: every thread runs independent AVX-512 FMA \
              chains; threads × FMAs × 16 lanes × 2 FLOP / time). `encoder GFLOP/s` is the encoder's FLOPs over its \
              median time.\n\n{table}",
@@ -564,6 +667,11 @@ fn bench(a: BenchArgs) -> Result<()> {
                     gives the executed count).",
                 ConvAlgorithm::Direct => "the CPU ran every convolution directly (`--encoder-convs direct`).",
             },
+            gpu = if rows.iter().any(topodiffuser::bench::on_real_gpu) {
+                "**Real GPU:** the `gpu` rows ran on the adapter named in the row."
+            } else {
+                "**Real GPU: not measured on a real GPU.** `gpu` rows, if any, ran on the software adapter named in the row."
+            },
             peak = topodiffuser::bench::fma_peak_gflops()
                 .map_or("not measured (no AVX-512F)".to_string(), |g| format!("**{g:.0} GFLOP/s** measured"))
         );
@@ -574,22 +682,36 @@ fn bench(a: BenchArgs) -> Result<()> {
 
 fn realism(a: RealismArgs) -> Result<()> {
     if let Some(p) = &a.png {
+        png_path(p)?;
         ensure_parent(p)?;
     }
     let rows = topodiffuser::sim::realism::compare_07(&a.kitti, a.seed, &ModelConfig::paper().bev, a.png.as_deref())?;
-    print!("{}", topodiffuser::sim::realism::markdown(&rows));
+    say!("{}", topodiffuser::sim::realism::markdown(&rows));
     Ok(())
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
     let backend: BackendChoice = a.sampling.backend.parse()?;
-    let steps_grid: Vec<usize> = a.ablate_steps.as_deref().map(|l| parse_list(l, "--ablate-steps")).transpose()?.unwrap_or_default();
-    let samples_grid: Vec<usize> = a.ablate_samples.as_deref().map(|l| parse_list(l, "--ablate-samples")).transpose()?.unwrap_or_default();
+    let steps_grid: Vec<usize> = a.ablate_steps.as_deref().map(|l| parse_list(l, "ablate-steps")).transpose()?.unwrap_or_default();
+    let samples_grid: Vec<usize> = a.ablate_samples.as_deref().map(|l| parse_list(l, "ablate-samples")).transpose()?.unwrap_or_default();
+    if a.max_scenes == Some(0) {
+        return Err(Error::arg("max-scenes", "expected at least 1 scene per sequence"));
+    }
+    if let Some(path) = &a.json {
+        ensure_parent(path)?;
+    }
     let max_k = samples_grid.iter().copied().chain([a.sampling.samples]).max().unwrap_or(1);
     let mut predictor = Predictor::load_with(&a.weights, a.preset.as_deref(), backend, max_k, a.sampling.cpu_options()?)?;
+    // Every (steps, K) the table and the ablations will ask for, refused now rather than after
+    // the runs before it.
+    let table = [(a.sampling.steps, a.sampling.samples)];
+    let ablations = steps_grid.iter().map(|&n| (n, a.sampling.samples)).chain(samples_grid.iter().map(|&k| (a.sampling.steps, k)));
+    for (n, k) in table.into_iter().chain(ablations) {
+        predictor.check(k, n)?;
+    }
     let data = topodiffuser::dataset::DatasetReader::open(&a.data)?;
     let opts = topodiffuser::eval::EvalOptions {
-        sequences: split_list(&a.sequences),
+        sequences: nonempty_list(&a.sequences, "sequences")?,
         samples: a.sampling.samples,
         steps: a.sampling.steps,
         seed: a.sampling.seed,
@@ -598,7 +720,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     };
     let mut mtp = a.mtp.as_deref().map(|w| Predictor::load(w, None, backend, a.sampling.samples)).transpose()?;
     let rows = topodiffuser::eval::evaluate(&mut predictor, mtp.as_mut(), &data, &opts)?;
-    println!(
+    sayln!(
         "weights {} ({}), backend {}, K = {}, N = {} steps",
         a.weights.display(),
         if predictor.trained { "trained" } else { "UNTRAINED" },
@@ -606,16 +728,16 @@ fn eval(a: EvalArgs) -> Result<()> {
         a.sampling.samples,
         a.sampling.steps
     );
-    print!("{}", topodiffuser::eval::markdown(&rows));
+    say!("{}", topodiffuser::eval::markdown(&rows));
     let steps_rows =
         topodiffuser::eval::ablate(&mut predictor, &data, &opts, &steps_grid.iter().map(|&n| (n, a.sampling.samples)).collect::<Vec<_>>())?;
     let samples_rows =
         topodiffuser::eval::ablate(&mut predictor, &data, &opts, &samples_grid.iter().map(|&k| (a.sampling.steps, k)).collect::<Vec<_>>())?;
     if !steps_rows.is_empty() {
-        print!("{}", topodiffuser::eval::ablation_markdown("denoising steps", &steps_rows));
+        say!("{}", topodiffuser::eval::ablation_markdown("denoising steps", &steps_rows));
     }
     if !samples_rows.is_empty() {
-        print!("{}", topodiffuser::eval::ablation_markdown("samples K", &samples_rows));
+        say!("{}", topodiffuser::eval::ablation_markdown("samples K", &samples_rows));
     }
     if let Some(path) = &a.json {
         let doc = json!({"table": rows, "ablation_steps": steps_rows, "ablation_samples": samples_rows});
