@@ -56,5 +56,9 @@ pub trait Backend {
     fn name(&self) -> String;
     /// The largest K this executor's buffers were allocated for.
     fn max_rows(&self) -> usize;
+    /// Whether it runs on GPU hardware (not the CPU, nor a software adapter such as lavapipe).
+    fn real_gpu(&self) -> bool {
+        false
+    }
     fn predict(&mut self, plan: &Plan, bev: &[f32], req: &Request) -> Result<RawPrediction>;
 }

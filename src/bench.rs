@@ -61,6 +61,8 @@ pub struct PeerTiming {
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchRow {
     pub backend: String,
+    /// Whether the backend ran on GPU hardware (not the CPU path or a software adapter).
+    pub real_gpu: bool,
     pub preset: String,
     pub samples: usize,
     pub steps: usize,
@@ -195,6 +197,7 @@ fn time_rows(predictors: &mut [Predictor], preset: &str, bev: &[f32], k: usize, 
             let p50 = quantile(&total, 0.5);
             BenchRow {
                 backend: p.backend_name(),
+                real_gpu: p.on_real_gpu(),
                 preset: preset.to_string(),
                 samples: k,
                 steps: n,
@@ -221,6 +224,19 @@ const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
 /// denoising split), built for the largest K. A configuration's rows (one per precision and
 /// split) run interleaved, prediction by prediction, then the peer once for all of them.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
+    if opts.iters == 0 {
+        return Err(crate::error::Error::arg("iters", "expected at least 1 timed prediction per configuration"));
+    }
+    // Every preset, K and step count, refused before any configuration runs.
+    for preset in &opts.presets {
+        let cfg = ModelConfig::preset(preset)?;
+        for &n in &opts.steps {
+            crate::model::sampler::Schedule::new(&cfg.schedule).coefs(n)?;
+        }
+    }
+    for &k in &opts.samples {
+        crate::predictor::check_samples(k)?;
+    }
     if opts.denoiser_weights.is_empty() {
         return Err(crate::error::Error::arg("denoiser-weights", "expected at least one of f32, f16"));
     }
@@ -305,14 +321,8 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     Ok(rows)
 }
 
-/// Whether a row ran on a real GPU: a `gpu` row whose adapter is GPU hardware, as
-/// `gpu::device::is_real_gpu` has it (the backend's name ends with the adapter's `(backend,
-/// device type)`, `Gpu::describe`).
-pub fn on_real_gpu(row: &BenchRow) -> bool {
-    row.backend.starts_with("gpu") && ["DiscreteGpu))", "IntegratedGpu))", "VirtualGpu))"].iter().any(|t| row.backend.ends_with(t))
-}
-
-/// The rows as a markdown table; a failed peer run is listed under it.
+/// The rows as a markdown table; a failed peer run is listed under it, once per configuration
+/// (its rows share the run).
 pub fn markdown(rows: &[BenchRow]) -> String {
     let mut s = String::from(
         "| backend | preset | K | steps | p50 (ms) | p99 (ms) | max (ms) | encoder p50 (ms) | denoise p50 (ms) | GFLOP / prediction | GFLOP/s | encoder GFLOP/s | PyTorch eager p50 (ms) | ours / eager | torch.compile p50 (ms) | ours / compile |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
@@ -341,17 +351,21 @@ pub fn markdown(rows: &[BenchRow]) -> String {
             r.encoder_gflops_per_s
         );
     }
+    let mut listed = Vec::new();
     for r in rows {
         for t in r.peer.iter().filter(|t| t.error.is_some()) {
-            s += &format!(
-                "\nPyTorch {} peer of `{}`, {}, K = {}, {} steps failed: {}\n",
+            let line = format!(
+                "\nPyTorch {} peer, {}, K = {}, {} steps, failed: {}\n",
                 t.mode,
-                r.backend,
                 r.preset,
                 r.samples,
                 r.steps,
                 t.error.as_deref().unwrap_or_default()
             );
+            if !listed.contains(&line) {
+                s += &line;
+                listed.push(line);
+            }
         }
     }
     s

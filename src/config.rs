@@ -351,7 +351,7 @@ impl ModelConfig {
         if self.schedule.num_train_timesteps == 0 || self.schedule.num_train_timesteps > 1000 {
             return bad("schedule.num_train_timesteps", "1..=1000");
         }
-        if self.schedule.clip_sample_range.is_nan() || self.schedule.clip_sample_range <= 0.0 {
+        if !self.schedule.clip_sample_range.is_finite() || self.schedule.clip_sample_range <= 0.0 {
             return bad("schedule.clip_sample_range", "a positive number");
         }
         for d in 0..2 {

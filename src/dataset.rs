@@ -217,8 +217,8 @@ impl DatasetReader {
         if meta["format"] != FORMAT {
             return Err(Error::input(&path, format!("field `format`: expected \"{FORMAT}\"")));
         }
-        let config =
-            ModelConfig::from_json(&meta["config"].to_string()).map_err(|e| Error::input(&path, format!("field `config`: {e}")))?;
+        let config = ModelConfig::from_json(&meta["config"].to_string())
+            .map_err(|e| Error::input(&path, format!("field `config`: {}", e.into_detail())))?;
         let counts = meta["counts"].as_object().ok_or_else(|| Error::input(&path, "field `counts`: expected an object"))?;
         Ok(DatasetReader { root: root.to_path_buf(), config, sequences: counts.keys().cloned().collect() })
     }

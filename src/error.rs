@@ -40,6 +40,15 @@ impl Error {
         Error::Io { path: path.as_ref().to_path_buf(), source }
     }
 
+    /// What a config error says without its `config:` prefix (any other error as it prints),
+    /// for reporting it under the file and field it was read from.
+    pub fn into_detail(self) -> String {
+        match self {
+            Error::Config(what) => what,
+            other => other.to_string(),
+        }
+    }
+
     /// Shorthand for [`Error::Arg`].
     pub fn arg(name: &'static str, what: impl Into<String>) -> Self {
         Error::Arg { name, what: what.into() }

@@ -48,7 +48,7 @@ impl std::fmt::Display for BackendChoice {
 pub const MAX_SAMPLES: usize = 4096;
 
 /// Refuses a K outside `1..=MAX_SAMPLES`.
-fn check_samples(k: usize) -> Result<()> {
+pub fn check_samples(k: usize) -> Result<()> {
     if !(1..=MAX_SAMPLES).contains(&k) {
         return Err(Error::arg("samples", format!("expected K in 1..={MAX_SAMPLES}, got {k}")));
     }
@@ -106,7 +106,7 @@ pub struct Predictor {
 fn finite(values: &[f32], what: &str) -> Result<()> {
     match values.iter().position(|v| !v.is_finite()) {
         Some(i) => Err(Error::NonFinite(format!(
-            "{what}: value {i} is {}; the weights overflow f32 somewhere in the network (are they a trained checkpoint?)",
+            "{what}: value {i} is {}: the weights, though finite, overflow f32 somewhere in the network",
             values[i]
         ))),
         None => Ok(()),
@@ -206,6 +206,11 @@ impl Predictor {
         self.backend.name()
     }
 
+    /// Whether predictions run on GPU hardware (not the CPU path or a software adapter).
+    pub fn on_real_gpu(&self) -> bool {
+        self.backend.real_gpu()
+    }
+
     /// Refuses, before any work, what [`Predictor::predict`] would refuse of these K and steps:
     /// K outside `1..=` the samples this predictor was built for (the MTP baseline: its modes),
     /// or a step count the schedule does not allow.
@@ -265,6 +270,7 @@ impl Predictor {
         let raw = self.backend.predict(&self.plan, bev, &req)?;
         finite(&raw.trajectories, "trajectories")?;
         let logits = raw.mode_logits.as_deref().ok_or_else(|| Error::Gpu("the executor returned no mode logits".into()))?;
+        finite(logits, "mode logits")?;
         let top = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
         let e: Vec<f64> = logits.iter().map(|&l| (l as f64 - top).exp()).collect();
         let sum: f64 = e.iter().sum();

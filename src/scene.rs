@@ -35,10 +35,11 @@ impl Scene {
         bev::rasterize(cfg, &self.points, &self.history, &self.route)
     }
 
-    /// [`Scene::rasterize`], refusing a route (read from `route`) or a history of two or more
-    /// points (from `history`) that draws no pixel on the grid: points given in another frame
-    /// than the ego's (world or map coordinates), or far outside the raster, would otherwise
-    /// leave the channel empty and the prediction silently blind to it.
+    /// [`Scene::rasterize`], refusing a route, or a history of two or more points, that draws no
+    /// pixel on the grid: points given in another frame than the ego's (world or map
+    /// coordinates), or far outside the raster, would otherwise leave the channel empty and the
+    /// prediction silently blind to it. `history` and `route` name the files the points were read
+    /// from, for the error.
     pub fn rasterize_checked(&self, cfg: &BevConfig, history: &Path, route: &Path) -> Result<Bev> {
         let raster = self.rasterize(cfg);
         let frame = format!(

@@ -145,13 +145,7 @@ impl TensorFile {
     fn stored_config(&self, preset: Option<&str>) -> Result<ModelConfig> {
         // The config's own error, under this file's name and the metadata key.
         let parse = |json: &str| {
-            ModelConfig::from_json(json).map_err(|e| {
-                let what = match e {
-                    Error::Config(what) => what,
-                    other => other.to_string(),
-                };
-                Error::input(&self.path, format!("metadata `config`: {what}"))
-            })
+            ModelConfig::from_json(json).map_err(|e| Error::input(&self.path, format!("metadata `config`: {}", e.into_detail())))
         };
         match (self.metadata.get(META_CONFIG), preset) {
             (Some(json), None) => parse(json),

@@ -38,21 +38,18 @@ fn good() -> Inputs {
     Inputs { scan: root().join("data/kitti/velodyne/07/000000.bin"), history: ex.join("history.csv"), route: ex.join("route.csv") }
 }
 
+/// `predict` on these inputs and weights, then `extra`.
+fn predict_command(inp: &Inputs, weights: &Path, extra: &[&str]) -> Command {
+    let mut cmd = Command::new(BIN);
+    cmd.arg("predict").arg("--weights").arg(weights);
+    cmd.arg("--scan").arg(&inp.scan).arg("--history").arg(&inp.history).arg("--route").arg(&inp.route);
+    cmd.args(extra);
+    cmd
+}
+
 /// Runs `predict` and returns (success, stderr).
 fn predict(inp: &Inputs, weights: &Path, extra: &[&str]) -> (bool, String) {
-    let out = Command::new(BIN)
-        .arg("predict")
-        .arg("--weights")
-        .arg(weights)
-        .arg("--scan")
-        .arg(&inp.scan)
-        .arg("--history")
-        .arg(&inp.history)
-        .arg("--route")
-        .arg(&inp.route)
-        .args(extra)
-        .output()
-        .unwrap();
+    let out = predict_command(inp, weights, extra).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(!stderr.contains("panicked"), "panic: {stderr}");
     (out.status.success(), stderr)
@@ -77,19 +74,7 @@ fn write(name: &str, bytes: &[u8]) -> PathBuf {
 #[test]
 fn good_inputs_predict_and_are_labelled_untrained() {
     let json = tmp("good.json");
-    let out = Command::new(BIN)
-        .args(["predict", "--samples", "3", "--steps", "4", "--json"])
-        .arg(&json)
-        .arg("--weights")
-        .arg(weights())
-        .arg("--scan")
-        .arg(good().scan)
-        .arg("--history")
-        .arg(good().history)
-        .arg("--route")
-        .arg(good().route)
-        .output()
-        .unwrap();
+    let out = predict_command(&good(), weights(), &["--samples", "3", "--steps", "4", "--json", json.to_str().unwrap()]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("UNTRAINED"));
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
@@ -241,25 +226,23 @@ fn run(args: &[&str]) -> (bool, String, String) {
 }
 
 #[test]
-fn a_closed_stdout_ends_the_command_quietly() {
-    // `topodiffuser predict ... | head -1`: the reader is gone before the lines are written.
-    let mut child = Command::new(BIN)
-        .args(["predict", "--samples", "4", "--steps", "2", "--backend", "cpu", "--weights"])
-        .arg(weights())
-        .arg("--scan")
-        .arg(good().scan)
-        .arg("--history")
-        .arg(good().history)
-        .arg("--route")
-        .arg(good().route)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+fn a_closed_stdout_drops_the_printout_but_not_the_files() {
+    // `topodiffuser predict ... --json F | head -1`: the reader is gone before the lines are
+    // written; the JSON is written all the same, and the exit is clean.
+    let json = tmp("closed_stdout.json");
+    std::fs::remove_file(&json).ok();
+    let mut child =
+        predict_command(&good(), weights(), &["--samples", "4", "--steps", "2", "--backend", "cpu", "--json", json.to_str().unwrap()])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
     drop(child.stdout.take());
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success() && stderr.is_empty(), "exit {:?}, stderr: {stderr}", out.status);
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).expect("the JSON was not written")).unwrap();
+    assert_eq!(doc["trajectories"].as_array().unwrap().len(), 4);
 }
 
 #[test]
@@ -338,7 +321,10 @@ fn config_metadata_out_of_range_is_refused_before_it_runs() {
         ("reversed_x.safetensors", "/bev/x_range", json!([32.0, -32.0]), "bev.x_range"),
         ("flat_density.safetensors", "/bev/density_saturation", json!(0.0), "bev.density_saturation"),
     ] {
-        fails_naming(predict(&good(), &with_config(name, pointer, value), &[]), &[name, "metadata `config`", field]);
+        let out = predict_command(&good(), &with_config(name, pointer, value), &[]).output().unwrap();
+        let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr).to_string());
+        assert!(stdout.is_empty(), "{name}: ran before refusing: {stdout}");
+        fails_naming((out.status.success(), stderr), &[name, "metadata `config`", field]);
     }
     let maybe = with_metadata("maybe_trained.safetensors", |m| {
         m.insert("trained".into(), "maybe".into());
@@ -356,21 +342,31 @@ fn config_metadata_out_of_range_is_refused_before_it_runs() {
 fn eval_refuses_its_arguments_before_it_runs() {
     let w = weights().to_str().unwrap().to_string();
     let data = root().join("data/examples/kitti-sim");
-    let eval = |extra: &[&str]| {
-        let mut args = vec!["eval", "--weights", &w, "--data", data.to_str().unwrap(), "--backend", "cpu"];
+    let mtp = root().join("weights/mtp-baseline-compact.safetensors");
+    let eval = |weights: &str, extra: &[&str]| {
+        let mut args = vec!["eval", "--weights", weights, "--data", data.to_str().unwrap(), "--backend", "cpu"];
         args.extend(extra);
         run(&args)
     };
-    for (extra, needles) in [
-        (&["--ablate-steps", "5,0"][..], &["steps", "1..=100", "got 0"][..]),
-        (&["--ablate-samples", "0"], &["samples", "got 0"]),
-        (&["--max-scenes", "0"], &["max-scenes"]),
-        (&["--sequences", ","], &["sequences", "list"]),
+    for (weights, extra, needles) in [
+        (w.as_str(), &["--ablate-steps", "5,0"][..], &["argument ablate-steps", "1..=100", "got 0"][..]),
+        (&w, &["--ablate-samples", "0"], &["argument ablate-samples", "got 0"]),
+        (&w, &["--ablate-samples", "5,5000"], &["argument ablate-samples", "got 5000"]),
+        (&w, &["--steps", "0"], &["argument steps", "got 0"]),
+        (&w, &["--max-scenes", "0"], &["argument max-scenes"]),
+        (&w, &["--sequences", ","], &["argument sequences", "list"]),
+        (mtp.to_str().unwrap(), &["--ablate-steps", "5"], &["argument ablate-steps", "MTP"]),
     ] {
-        let (ok, stdout, stderr) = eval(extra);
+        let (ok, stdout, stderr) = eval(weights, extra);
         assert!(stdout.is_empty(), "{extra:?}: ran before refusing: {stdout}");
         fails_naming((ok, stderr), needles);
     }
+    // A model whose raster settings are not the dataset's: demo names the field that differs.
+    let wide = with_config("wide_corridor.safetensors", "/bev/line_width_m", serde_json::json!(3.0));
+    let (ok, stdout, stderr) =
+        run(&["demo", "--weights", wide.to_str().unwrap(), "--backend", "cpu", "--out", tmp("demo").to_str().unwrap()]);
+    assert!(stdout.is_empty(), "demo ran before refusing: {stdout}");
+    fails_naming((ok, stderr), &["wide_corridor.safetensors", "line_width_m 3.0 vs 2.0"]);
 }
 
 #[test]
@@ -379,10 +375,14 @@ fn bench_and_dataset_refuse_empty_or_meaningless_settings() {
         (&["bench", "--samples", ""][..], &["samples", "list"][..]),
         (&["bench", "--backends", ","], &["backends", "list"]),
         (&["bench", "--iters", "0"], &["iters", "at least 1"]),
-        (&["bench", "--peer-compile"], &["peer-compile", "--peer"]),
+        (&["bench", "--presets", "compact", "--samples", "1,0", "--steps", "2"], &["argument samples", "got 0"]),
+        (&["bench", "--presets", "compact", "--samples", "1", "--steps", "2,0"], &["argument steps", "got 0"]),
+        (&["bench", "--peer-compile"], &["argument peer-compile:", "--peer"]),
+        (&["bench", "--peer-compile-samples", "5"], &["argument peer-compile-samples", "--peer-compile"]),
         (&["dataset", "--out", "/nonexistent-dir/never", "--stride", "0"], &["stride", "at least 1"]),
     ] {
-        let (ok, _, stderr) = run(args);
+        let (ok, stdout, stderr) = run(args);
+        assert!(stdout.is_empty(), "{args:?}: ran before refusing: {stdout}");
         fails_naming((ok, stderr), needles);
     }
 }

@@ -133,6 +133,10 @@ def cond_dim(cfg: dict) -> int:
 MODALITIES = {"LMH": [0, 1, 2, 3, 4], "LM": [0, 1, 2, 3], "L": [0, 1, 2]}
 
 
+# src/config.rs TRAJ_NORM_MAX_M: the largest waypoint delta a traj_norm bound may name.
+TRAJ_NORM_MAX_M = 1000.0
+
+
 def validate_config(cfg: dict) -> None:
     """The rules of src/config.rs `ModelConfig::validate`; raises ValueError naming the field."""
 
@@ -160,8 +164,18 @@ def validate_config(cfg: dict) -> None:
         bad("(integer field)", "non-negative integers (serde reads usize)")
     if b["height"] == 0 or b["width"] == 0:
         bad("bev.height/width", "positive sizes")
-    if not b["resolution"] > 0:
+    finite = lambda v: isinstance(v, (int, float)) and math.isfinite(v)
+    if not (finite(b["resolution"]) and b["resolution"] > 0):
         bad("bev.resolution", "a positive number of metres per pixel")
+    for field in ["x_range", "y_range", "z_range"]:
+        lo, hi = b[field]
+        if not (finite(lo) and finite(hi) and lo < hi):
+            bad(f"bev.{field}", "[min, max] in metres with min < max")
+    if not (finite(b["density_saturation"]) and b["density_saturation"] > 1):
+        bad("bev.density_saturation", "a point count > 1 (the density channel is ln(n + 1) / ln(saturation))")
+    longest = max(b["height"], b["width"]) * b["resolution"]
+    if not (finite(b["line_width_m"]) and b["resolution"] <= b["line_width_m"] <= longest):
+        bad("bev.line_width_m", f"a corridor width in metres from one pixel ({b['resolution']} m) to the grid's extent ({longest} m)")
     if e["in_channels"] != 5:
         bad("encoder.in_channels", "5 (intensity, height, density, route, history)")
     if len(e["stages"]) != 4 or any(s["planes"] == 0 or s["blocks"] == 0 for s in e["stages"]):
@@ -193,11 +207,12 @@ def validate_config(cfg: dict) -> None:
         bad("schedule.beta_schedule", '"squaredcos_cap_v2"')
     if not 0 < s["num_train_timesteps"] <= 1000:
         bad("schedule.num_train_timesteps", "1..=1000")
-    if not s["clip_sample_range"] > 0:
+    if not (finite(s["clip_sample_range"]) and s["clip_sample_range"] > 0):
         bad("schedule.clip_sample_range", "a positive number")
     for d in range(2):
-        if not cfg["traj_norm"]["max"][d] > cfg["traj_norm"]["min"][d]:
-            bad("traj_norm", "max > min in both dimensions")
+        lo, hi = cfg["traj_norm"]["min"][d], cfg["traj_norm"]["max"][d]
+        if not (finite(lo) and finite(hi) and abs(lo) <= TRAJ_NORM_MAX_M and abs(hi) <= TRAJ_NORM_MAX_M and lo < hi):
+            bad("traj_norm", f"max > min in both dimensions, in metres within ±{TRAJ_NORM_MAX_M:g}")
     if cfg.get("modalities", "LMH") not in MODALITIES:
         bad("modalities", "one of " + ", ".join(MODALITIES))
     if "mtp" in cfg:

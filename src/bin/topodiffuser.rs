@@ -13,9 +13,9 @@ use topodiffuser::{
     PredictOptions, Predictor, Result,
 };
 
-/// Writes to stdout, returning an error instead of panicking as `print!` does when stdout is
-/// gone: a closed pipe (`topodiffuser predict ... | head -1`) then ends the command quietly
-/// ([`main`]).
+/// Writes to stdout without panicking as `print!` does when stdout is gone: once the reader
+/// of a pipe has left (`topodiffuser predict ... | head -1`), the rest of the output is
+/// dropped and the command goes on to write its files and exit as it would.
 macro_rules! say {
     ($($arg:tt)*) => {
         write_stdout(format_args!($($arg)*))?
@@ -31,12 +31,21 @@ macro_rules! sayln {
 
 fn write_stdout(args: std::fmt::Arguments) -> Result<()> {
     use std::io::Write;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    /// Set once a write found the pipe's reader gone.
+    static READER_GONE: AtomicBool = AtomicBool::new(false);
+    if READER_GONE.load(Ordering::Relaxed) {
+        return Ok(());
+    }
     let mut out = std::io::stdout().lock();
-    out.write_fmt(args).and_then(|()| out.flush()).map_err(|e| Error::io(STDOUT, e))
+    match out.write_fmt(args).and_then(|()| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+            READER_GONE.store(true, Ordering::Relaxed);
+            Ok(())
+        }
+        written => written.map_err(|e| Error::io("stdout", e)),
+    }
 }
-
-/// The name [`write_stdout`]'s errors carry.
-const STDOUT: &str = "stdout";
 
 /// TopoDiffuser: multi-modal trajectory prediction from LiDAR, history and a topometric route.
 #[derive(Parser)]
@@ -339,22 +348,10 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        // The reader of our output went away (`| head`): it has what it wanted.
-        Err(Error::Io { path, source }) if path == Path::new(STDOUT) && source.kind() == std::io::ErrorKind::BrokenPipe => {
-            ExitCode::SUCCESS
-        }
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::FAILURE
         }
-    }
-}
-
-/// The scene's raster on `cfg`'s grid, refusing a route or history that misses the grid.
-fn rasterize(s: &scene::Scene, a: &SceneArgs, cfg: &ModelConfig) -> Result<topodiffuser::bev::Bev> {
-    match (&a.history, &a.route) {
-        (Some(h), Some(r)) => s.rasterize_checked(&cfg.bev, h, r),
-        _ => Err(Error::arg("scene", "give --scan, --history and --route (or --bev)")),
     }
 }
 
@@ -366,10 +363,15 @@ fn png_path(path: &Path) -> Result<()> {
     }
 }
 
-/// The scene from --scan/--history/--route, with a clear error when they are missing.
-fn load_scene(a: &SceneArgs) -> Result<scene::Scene> {
+/// The scene from --scan/--history/--route rasterised on `cfg`'s grid, with a clear error when
+/// they are missing, malformed, or miss the grid; and the scene itself.
+fn load_scene(a: &SceneArgs, cfg: &ModelConfig) -> Result<(scene::Scene, topodiffuser::bev::Bev)> {
     match (&a.scan, &a.history, &a.route) {
-        (Some(s), Some(h), Some(r)) => scene::Scene::load(s, h, r),
+        (Some(s), Some(h), Some(r)) => {
+            let scene = scene::Scene::load(s, h, r)?;
+            let raster = scene.rasterize_checked(&cfg.bev, h, r)?;
+            Ok((scene, raster))
+        }
         _ => Err(Error::arg("scene", "give --scan, --history and --route (or --bev)")),
     }
 }
@@ -388,8 +390,8 @@ fn predict(a: PredictArgs) -> Result<()> {
     let (bev, scene) = match &a.bev {
         Some(path) => (scene::read_bev_file(path, &cfg.bev)?, None),
         None => {
-            let s = load_scene(&a.scene)?;
-            (rasterize(&s, &a.scene, &cfg)?.data, Some(s))
+            let (s, raster) = load_scene(&a.scene, &cfg)?;
+            (raster.data, Some(s))
         }
     };
     let noise = match &a.noise {
@@ -489,17 +491,23 @@ fn demo(a: DemoArgs) -> Result<()> {
     Ok(())
 }
 
-/// Refuses weights whose raster grid is not the dataset's (the rasters are stored on its grid).
+/// Refuses weights whose raster settings (`config.bev`) are not the dataset's: its rasters were
+/// made with those.
 fn same_grid(weights: &Path, cfg: &ModelConfig, data: &Path, data_cfg: &ModelConfig) -> Result<()> {
-    if cfg.bev != data_cfg.bev {
-        let grid = |c: &ModelConfig| format!("preset {}, {} × {} at {} m", c.name, c.bev.height, c.bev.width, c.bev.resolution);
+    let (ours, theirs) = (serde_json::to_value(&cfg.bev).expect("json"), serde_json::to_value(&data_cfg.bev).expect("json"));
+    let differ: Vec<String> = (ours.as_object().expect("a struct").iter())
+        .filter(|(field, v)| theirs.get(field.as_str()) != Some(*v))
+        .map(|(field, v)| format!("{field} {v} vs {}", theirs[field.as_str()]))
+        .collect();
+    if !differ.is_empty() {
         return Err(Error::input(
             weights,
             format!(
-                "its raster grid ({}) is not that of the dataset {} ({}): use weights and data of one preset",
-                grid(cfg),
+                "config.bev (preset {}) differs from that of the dataset {} (preset {}): {}; use weights and data of one preset",
+                cfg.name,
                 data.display(),
-                grid(data_cfg)
+                data_cfg.name,
+                differ.join(", ")
             ),
         ));
     }
@@ -511,8 +519,7 @@ fn bev(a: BevArgs) -> Result<()> {
         Some(w) => config_of(w, None)?,
         None => ModelConfig::preset(&a.preset)?,
     };
-    let s = load_scene(&a.scene)?;
-    let raster = rasterize(&s, &a.scene, &cfg)?;
+    let (_, raster) = load_scene(&a.scene, &cfg)?;
     let meta = HashMap::from([("format".to_string(), "topodiffuser-bev/1".to_string()), ("config".to_string(), cfg.to_json())]);
     ensure_parent(&a.out)?;
     weights::write_f32(&a.out, &[("bev".into(), vec![5, raster.height, raster.width], raster.data)], meta)?;
@@ -596,14 +603,11 @@ fn parse_list<T: std::str::FromStr>(s: &str, flag: &'static str) -> Result<Vec<T
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
-    if a.iters == 0 {
-        return Err(Error::arg("iters", "expected at least 1 timed prediction per configuration"));
-    }
-    if a.peer.is_none() && (a.peer_compile || a.peer_compile_samples.is_some()) {
-        return Err(Error::arg("peer-compile", "times torch.compile beside the PyTorch peer: give --peer as well"));
-    }
     if !a.peer_compile && a.peer_compile_samples.is_some() {
         return Err(Error::arg("peer-compile-samples", "chooses the K values of --peer-compile: give --peer-compile as well"));
+    }
+    if a.peer.is_none() && a.peer_compile {
+        return Err(Error::arg("peer-compile", "times torch.compile beside the PyTorch peer: give --peer as well"));
     }
     for path in [&a.json, &a.markdown].into_iter().flatten() {
         ensure_parent(path)?;
@@ -667,7 +671,7 @@ fn bench(a: BenchArgs) -> Result<()> {
                     gives the executed count).",
                 ConvAlgorithm::Direct => "the CPU ran every convolution directly (`--encoder-convs direct`).",
             },
-            gpu = if rows.iter().any(topodiffuser::bench::on_real_gpu) {
+            gpu = if rows.iter().any(|r| r.real_gpu) {
                 "**Real GPU:** the `gpu` rows ran on the adapter named in the row."
             } else {
                 "**Real GPU: not measured on a real GPU.** `gpu` rows, if any, ran on the software adapter named in the row."
@@ -700,14 +704,23 @@ fn eval(a: EvalArgs) -> Result<()> {
     if let Some(path) = &a.json {
         ensure_parent(path)?;
     }
+    for &k in &samples_grid {
+        topodiffuser::predictor::check_samples(k).map_err(|e| as_flag(e, "ablate-samples"))?;
+    }
     let max_k = samples_grid.iter().copied().chain([a.sampling.samples]).max().unwrap_or(1);
     let mut predictor = Predictor::load_with(&a.weights, a.preset.as_deref(), backend, max_k, a.sampling.cpu_options()?)?;
     // Every (steps, K) the table and the ablations will ask for, refused now rather than after
-    // the runs before it.
-    let table = [(a.sampling.steps, a.sampling.samples)];
-    let ablations = steps_grid.iter().map(|&n| (n, a.sampling.samples)).chain(samples_grid.iter().map(|&k| (a.sampling.steps, k)));
-    for (n, k) in table.into_iter().chain(ablations) {
-        predictor.check(k, n)?;
+    // the runs before it, under the flag that asked for it.
+    predictor.check(a.sampling.samples, a.sampling.steps)?;
+    if predictor.is_mtp() && !(steps_grid.is_empty() && samples_grid.is_empty()) {
+        let flag = if steps_grid.is_empty() { "ablate-samples" } else { "ablate-steps" };
+        return Err(Error::arg(flag, "the steps and samples ablations are for the diffusion model, not the MTP baseline"));
+    }
+    for &n in &steps_grid {
+        predictor.check(a.sampling.samples, n).map_err(|e| as_flag(e, "ablate-steps"))?;
+    }
+    for &k in &samples_grid {
+        predictor.check(k, a.sampling.steps).map_err(|e| as_flag(e, "ablate-samples"))?;
     }
     let data = topodiffuser::dataset::DatasetReader::open(&a.data)?;
     let opts = topodiffuser::eval::EvalOptions {
@@ -744,6 +757,14 @@ fn eval(a: EvalArgs) -> Result<()> {
         write_file(path, serde_json::to_string_pretty(&doc).expect("json").as_bytes())?;
     }
     Ok(())
+}
+
+/// An argument error named after `flag`, the flag whose value it is about.
+fn as_flag(e: Error, flag: &'static str) -> Error {
+    match e {
+        Error::Arg { what, .. } => Error::Arg { name: flag, what },
+        other => other,
+    }
 }
 
 /// Creates the folder an output file goes in.

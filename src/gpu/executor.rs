@@ -1057,6 +1057,10 @@ impl Backend for GpuBackend {
         self.max_rows
     }
 
+    fn real_gpu(&self) -> bool {
+        super::device::is_real_gpu(self.ctx.gpu.info.device_type)
+    }
+
     fn predict(&mut self, plan: &Plan, bev: &[f32], req: &Request) -> Result<RawPrediction> {
         let start = Instant::now();
         let rows = req.samples;
