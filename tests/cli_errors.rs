@@ -356,6 +356,8 @@ fn eval_refuses_its_arguments_before_it_runs() {
         (&w, &["--max-scenes", "0"], &["argument max-scenes"]),
         (&w, &["--sequences", ","], &["argument sequences", "list"]),
         (mtp.to_str().unwrap(), &["--ablate-steps", "5"], &["argument ablate-steps", "MTP"]),
+        // The MTP baseline beside the model predicts 5 modes.
+        (&w, &["--mtp", mtp.to_str().unwrap(), "--samples", "6"], &["argument mtp", "5 samples", "K = 6"]),
     ] {
         let (ok, stdout, stderr) = eval(weights, extra);
         assert!(stdout.is_empty(), "{extra:?}: ran before refusing: {stdout}");

@@ -732,6 +732,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         progress: true,
     };
     let mut mtp = a.mtp.as_deref().map(|w| Predictor::load(w, None, backend, a.sampling.samples)).transpose()?;
+    if let Some(m) = &mtp {
+        m.check(a.sampling.samples, a.sampling.steps).map_err(|e| as_flag(e, "mtp"))?;
+    }
     let rows = topodiffuser::eval::evaluate(&mut predictor, mtp.as_mut(), &data, &opts)?;
     sayln!(
         "weights {} ({}), backend {}, K = {}, N = {} steps",
