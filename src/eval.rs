@@ -105,11 +105,18 @@ pub struct AblationRow {
 }
 
 /// TopoDiffuser at each `(steps, samples)` of `grid`, pooled over `opts.sequences`.
-pub fn ablate(predictor: &mut Predictor, data: &DatasetReader, opts: &EvalOptions, grid: &[(usize, usize)]) -> Result<Vec<AblationRow>> {
-    check_grid(predictor, data)?;
+/// Refuses an ablation grid of `(steps, K)` the predictor cannot run: any for the MTP baseline
+/// (it has neither), else what [`Predictor::check`] refuses.
+pub fn check_ablation(predictor: &Predictor, grid: &[(usize, usize)]) -> Result<()> {
     if predictor.is_mtp() && !grid.is_empty() {
         return Err(Error::arg("ablate", "the steps and samples ablations are for the diffusion model, not the MTP baseline"));
     }
+    grid.iter().try_for_each(|&(steps, samples)| predictor.check(samples, steps))
+}
+
+pub fn ablate(predictor: &mut Predictor, data: &DatasetReader, opts: &EvalOptions, grid: &[(usize, usize)]) -> Result<Vec<AblationRow>> {
+    check_grid(predictor, data)?;
+    check_ablation(predictor, grid)?;
     let all: Vec<(String, Vec<SampleRecord>)> =
         opts.sequences.iter().map(|s| Ok((s.clone(), scenes(data, s, opts.max_scenes)?))).collect::<Result<_>>()?;
     let n: usize = all.iter().map(|(_, r)| r.len()).sum();

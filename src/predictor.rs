@@ -215,13 +215,20 @@ impl Predictor {
     /// K outside `1..=` the samples this predictor was built for (the MTP baseline: its modes),
     /// or a step count the schedule does not allow.
     pub fn check(&self, samples: usize, steps: usize) -> Result<()> {
+        self.check_rows(samples)?;
+        if !self.is_mtp() {
+            self.schedule.coefs(steps)?;
+        }
+        Ok(())
+    }
+
+    /// Refuses a K outside `1..=` the samples this predictor was built for (the MTP baseline:
+    /// its modes).
+    fn check_rows(&self, samples: usize) -> Result<()> {
         check_samples(samples)?;
         if samples > self.backend.max_rows() {
             let what = if self.is_mtp() { "the MTP baseline predicts" } else { "this predictor was built for at most" };
             return Err(Error::arg("samples", format!("{what} {} samples, asked for K = {samples}", self.backend.max_rows())));
-        }
-        if !self.is_mtp() {
-            self.schedule.coefs(steps)?;
         }
         Ok(())
     }
@@ -235,7 +242,7 @@ impl Predictor {
         if let Some(i) = bev.iter().position(|v| !v.is_finite()) {
             return Err(Error::arg("bev", format!("non-finite value at flat index {i}")));
         }
-        check_samples(opts.samples)?;
+        self.check_rows(opts.samples)?;
         if let Some(m) = &self.plan.mtp {
             return self.predict_mtp(bev, opts.samples, m.modes);
         }
@@ -263,9 +270,6 @@ impl Predictor {
     /// The MTP baseline: one pass, no sampling (steps and noise do not apply); the `samples`
     /// most probable of its `modes` trajectories, most probable first.
     fn predict_mtp(&mut self, bev: &[f32], samples: usize, modes: usize) -> Result<Prediction> {
-        if samples > modes {
-            return Err(Error::arg("samples", format!("the MTP baseline predicts {modes} modes, asked for K = {samples}")));
-        }
         let req = Request { samples: modes, coefs: &[], noise: &Noise::Seeded(0) };
         let raw = self.backend.predict(&self.plan, bev, &req)?;
         finite(&raw.trajectories, "trajectories")?;

@@ -712,16 +712,10 @@ fn eval(a: EvalArgs) -> Result<()> {
     // Every (steps, K) the table and the ablations will ask for, refused now rather than after
     // the runs before it, under the flag that asked for it.
     predictor.check(a.sampling.samples, a.sampling.steps)?;
-    if predictor.is_mtp() && !(steps_grid.is_empty() && samples_grid.is_empty()) {
-        let flag = if steps_grid.is_empty() { "ablate-samples" } else { "ablate-steps" };
-        return Err(Error::arg(flag, "the steps and samples ablations are for the diffusion model, not the MTP baseline"));
-    }
-    for &n in &steps_grid {
-        predictor.check(a.sampling.samples, n).map_err(|e| as_flag(e, "ablate-steps"))?;
-    }
-    for &k in &samples_grid {
-        predictor.check(k, a.sampling.steps).map_err(|e| as_flag(e, "ablate-samples"))?;
-    }
+    let steps_pairs: Vec<(usize, usize)> = steps_grid.iter().map(|&n| (n, a.sampling.samples)).collect();
+    let samples_pairs: Vec<(usize, usize)> = samples_grid.iter().map(|&k| (a.sampling.steps, k)).collect();
+    topodiffuser::eval::check_ablation(&predictor, &steps_pairs).map_err(|e| as_flag(e, "ablate-steps"))?;
+    topodiffuser::eval::check_ablation(&predictor, &samples_pairs).map_err(|e| as_flag(e, "ablate-samples"))?;
     let data = topodiffuser::dataset::DatasetReader::open(&a.data)?;
     let opts = topodiffuser::eval::EvalOptions {
         sequences: nonempty_list(&a.sequences, "sequences")?,
@@ -745,10 +739,8 @@ fn eval(a: EvalArgs) -> Result<()> {
         a.sampling.steps
     );
     say!("{}", topodiffuser::eval::markdown(&rows));
-    let steps_rows =
-        topodiffuser::eval::ablate(&mut predictor, &data, &opts, &steps_grid.iter().map(|&n| (n, a.sampling.samples)).collect::<Vec<_>>())?;
-    let samples_rows =
-        topodiffuser::eval::ablate(&mut predictor, &data, &opts, &samples_grid.iter().map(|&k| (a.sampling.steps, k)).collect::<Vec<_>>())?;
+    let steps_rows = topodiffuser::eval::ablate(&mut predictor, &data, &opts, &steps_pairs)?;
+    let samples_rows = topodiffuser::eval::ablate(&mut predictor, &data, &opts, &samples_pairs)?;
     if !steps_rows.is_empty() {
         say!("{}", topodiffuser::eval::ablation_markdown("denoising steps", &steps_rows));
     }
