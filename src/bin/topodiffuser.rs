@@ -81,6 +81,8 @@ enum Command {
     /// Print the paper's Table I (FDE, minADE, HitRate, HD, time) on a dataset's test sequences.
     #[command(allow_negative_numbers = true)]
     Eval(EvalArgs),
+    /// List the GPU adapters wgpu finds here, and the one `--backend gpu` and `--backend auto` would open.
+    Adapters,
 }
 
 #[derive(Args)]
@@ -345,6 +347,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => eval(a),
         Command::Realism(a) => realism(a),
         Command::Bench(a) => bench(a),
+        Command::Adapters => adapters(),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -555,6 +558,40 @@ fn init(a: InitArgs) -> Result<()> {
     ensure_parent(&a.out)?;
     weights::write_f32(&a.out, &src.drawn(), meta)?;
     sayln!("wrote {} (preset {}, seed {}, UNTRAINED random weights)", a.out.display(), cfg.name, a.seed);
+    Ok(())
+}
+
+fn adapters() -> Result<()> {
+    use topodiffuser::gpu::device::{self, AdapterPolicy};
+    let found = device::survey();
+    if found.is_empty() {
+        sayln!("wgpu finds no adapter here (no Vulkan, Metal, DX12 or GL driver; lavapipe is in mesa-vulkan-drivers)");
+    } else {
+        sayln!("wgpu adapters here, best ranked first:");
+    }
+    for (i, a) in found.iter().enumerate() {
+        sayln!(
+            "{:>3}. {}{}\n     driver: {}; timestamp queries {}; largest storage binding {} MiB",
+            i + 1,
+            a.describe(),
+            if a.real_gpu() { "" } else { " (software)" },
+            format!("{} {}", a.info.driver, a.info.driver_info).trim(),
+            if a.timestamps { "yes" } else { "no" },
+            a.max_storage_binding >> 20
+        );
+    }
+    let filter = device::adapter_filter_from_env();
+    match &filter {
+        Some(f) => sayln!("{}=`{f}`: only adapters whose name contains it", device::ADAPTER_ENV),
+        None => sayln!("{} is not set: any adapter name", device::ADAPTER_ENV),
+    }
+    let choice = |policy| match device::select_adapter(policy, filter.as_deref()) {
+        Ok(Some(a)) => device::AdapterReport::of(&a).describe(),
+        Ok(None) => "none: the CPU path (auto takes only real GPUs; software adapters are slower than the CPU)".into(),
+        Err(e) => format!("none ({e})"),
+    };
+    sayln!("--backend gpu opens:  {}", choice(AdapterPolicy::Any));
+    sayln!("--backend auto opens: {}", choice(AdapterPolicy::RealGpu));
     Ok(())
 }
 

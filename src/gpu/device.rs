@@ -113,6 +113,48 @@ pub fn select_adapter(policy: AdapterPolicy, filter: Option<&str>) -> Result<Opt
     Ok(candidates.into_iter().next())
 }
 
+/// One adapter wgpu finds, as `topodiffuser adapters` reports it.
+pub struct AdapterReport {
+    pub info: wgpu::AdapterInfo,
+    /// Whether it has timestamp queries (the GPU's own per-stage times).
+    pub timestamps: bool,
+    /// Its largest storage buffer binding, in bytes (what bounds K for a preset).
+    pub max_storage_binding: u64,
+}
+
+impl AdapterReport {
+    /// The report on `a`.
+    pub fn of(a: &wgpu::Adapter) -> Self {
+        let limits = a.limits();
+        AdapterReport {
+            info: a.get_info(),
+            timestamps: a.features().contains(wgpu::Features::TIMESTAMP_QUERY),
+            max_storage_binding: limits.max_storage_buffer_binding_size.min(limits.max_buffer_size),
+        }
+    }
+
+    /// Adapter name, backend and type, as everywhere else.
+    pub fn describe(&self) -> String {
+        describe(&self.info)
+    }
+
+    /// Whether it is real GPU hardware ([`is_real_gpu`]).
+    pub fn real_gpu(&self) -> bool {
+        is_real_gpu(self.info.device_type)
+    }
+}
+
+/// Every adapter wgpu finds on every backend, GL included (which [`select_adapter`] enumerates
+/// only when no other backend has an admissible one), best ranked first.
+pub fn survey() -> Vec<AdapterReport> {
+    let mut all = pollster::block_on(instance(wgpu::Backends::all()).enumerate_adapters(wgpu::Backends::all()));
+    all.sort_by_key(|a| {
+        let i = a.get_info();
+        (type_rank(i.device_type), backend_rank(i.backend))
+    });
+    all.iter().map(AdapterReport::of).collect()
+}
+
 /// A device and queue, with error capture.
 pub struct Gpu {
     pub device: wgpu::Device,
