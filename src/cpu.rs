@@ -24,6 +24,7 @@
 //! their GEMM columns in place ([`conv1d`]); the sample, ε̂ and the encoder's maps keep the plan's
 //! layout, which the DDPM update, the caller and the GPU backend share.
 
+use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::OnceLock;
 use std::thread::Thread;
@@ -63,6 +64,16 @@ enum Slot<'a> {
     Arena(usize, usize),
     /// A buffer the two members of a denoising team share ([`denoise_team`]).
     Raw(*mut f32, usize),
+}
+
+impl<'a> Slot<'a> {
+    /// A copy of a `Raw` slot: the team's views share one set of pointers ([`raw_slots`]).
+    fn copy_raw(&self) -> Slot<'a> {
+        match *self {
+            Slot::Raw(ptr, len) => Slot::Raw(ptr, len),
+            _ => unreachable!("team slots are raw"),
+        }
+    }
 }
 
 // SAFETY: the references are Send; a `Raw` pointer is shared by the two members of a denoising
@@ -160,6 +171,26 @@ fn relifetime<'a, 'b>(mut v: Vec<Slot<'a>>) -> Vec<Slot<'b>> {
     // SAFETY: `Slot<'a>` and `Slot<'b>` differ only in a lifetime, so they have one layout, and
     // the vector is empty: no slot of either lifetime is in it.
     unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast::<Slot<'b>>(), 0, v.capacity()) }
+}
+
+/// Raw slots over every buffer, whole, into `v` (a spare, [`SpareSlots::take`]): a denoising
+/// team's shared view ([`denoise_team`]). The slots borrow `bufs` for as long as they live, so
+/// nothing else reaches the buffers while the members may.
+fn raw_slots<'t>(mut v: Vec<Slot<'t>>, bufs: &'t mut [Vec<f32>]) -> Vec<Slot<'t>> {
+    v.extend(bufs.iter_mut().map(|b| Slot::Raw(b.as_mut_ptr(), b.len())));
+    v
+}
+
+/// The rows `rows` of `whole`'s per-row buffers (`row_lens` floats a row), and all of its fixed
+/// ones, into `v`: a team member's view of its own rows. Every view comes from the one set of
+/// pointers `raw_slots` took: taking `as_mut_ptr` again from a fresh `&mut` borrow would
+/// invalidate those taken before.
+fn row_slots<'t>(mut v: Vec<Slot<'t>>, whole: &[Slot<'t>], plan: &Plan, row_lens: &[usize], rows: Range<usize>) -> Vec<Slot<'t>> {
+    v.extend(whole.iter().zip(&plan.buffers).zip(row_lens).map(|((slot, desc), &row)| match (slot.copy_raw(), desc.extent) {
+        (Slot::Raw(ptr, _), Extent::PerRow) => Slot::Raw(ptr.wrapping_add(rows.start * row), rows.len() * row),
+        (raw, _) => raw,
+    }));
+    v
 }
 
 /// Read-only state every part shares.
@@ -834,26 +865,13 @@ impl Backend for CpuBackend {
         if let (false, Some(team)) = (req.coefs.is_empty(), team) {
             let rows_a = rows.div_ceil(2);
             // Both members see every buffer whole (`team_*`) and their own rows of the per-row
-            // ones (`rows_view_*`), through raw pointers taken once here.
-            let mut team_a = spare.take(n_bufs);
-            team_a.extend(self.bufs.iter_mut().map(|b| Slot::Raw(b.as_mut_ptr(), b.len())));
-            let raw = |s: &Slot| match *s {
-                Slot::Raw(ptr, len) => (ptr, len),
-                _ => unreachable!("team slots are raw"),
-            };
+            // ones (`rows_view_*`), through raw pointers taken once here. All four views borrow
+            // the buffers until they are given back below.
+            let team_a = raw_slots(spare.take(n_bufs), &mut self.bufs);
             let mut team_b = spare.take(n_bufs);
-            team_b.extend(team_a.iter().map(raw).map(|(ptr, len)| Slot::Raw(ptr, len)));
-            let row_slots = |mut v: Vec<Slot<'static>>, r0: usize, n: usize| {
-                v.extend((team_a.iter().map(raw).zip(&plan.buffers).zip(&self.row_lens)).map(
-                    |(((ptr, len), desc), &row)| match desc.extent {
-                        Extent::PerRow => Slot::Raw(ptr.wrapping_add(r0 * row), n * row),
-                        Extent::Fixed => Slot::Raw(ptr, len),
-                    },
-                ));
-                v
-            };
-            let rows_view_a = row_slots(spare.take(n_bufs), 0, rows_a);
-            let rows_view_b = row_slots(spare.take(n_bufs), rows_a, rows - rows_a);
+            team_b.extend(team_a.iter().map(Slot::copy_raw));
+            let rows_view_a = row_slots(spare.take(n_bufs), &team_a, plan, &self.row_lens, 0..rows_a);
+            let rows_view_b = row_slots(spare.take(n_bufs), &team_a, plan, &self.row_lens, rows_a..rows);
             let (mut team_a, mut team_b) = (Bufs::new(team_a, &mut []), Bufs::new(team_b, &mut []));
             let (mut rows_view_a, mut rows_view_b) = (Bufs::new(rows_view_a, &mut []), Bufs::new(rows_view_b, &mut []));
             let [scratch_a, scratch_b] = &mut self.scratch;
