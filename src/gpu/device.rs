@@ -155,6 +155,19 @@ pub fn survey() -> Vec<AdapterReport> {
     all.iter().map(AdapterReport::of).collect()
 }
 
+/// `f`'s output, polled once before anything waits on it: the futures of wgpu's native backends
+/// are ready when made, and `pollster::block_on` allocates its waker on every call (three times a
+/// prediction, for the error scopes).
+fn resolve<F: std::future::IntoFuture>(f: F) -> F::Output {
+    use std::future::Future;
+    use std::task::{Context, Poll, Waker};
+    let mut f = std::pin::pin!(f.into_future());
+    match f.as_mut().poll(&mut Context::from_waker(Waker::noop())) {
+        Poll::Ready(v) => v,
+        Poll::Pending => pollster::block_on(f),
+    }
+}
+
 /// A device and queue, with error capture.
 pub struct Gpu {
     pub device: wgpu::Device,
@@ -223,7 +236,7 @@ impl Gpu {
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let value = f();
-        let errors = [validation.pop(), oom.pop(), internal.pop()].map(pollster::block_on);
+        let errors = [validation.pop(), oom.pop(), internal.pop()].map(resolve);
         if let Some(e) = errors.into_iter().flatten().next() {
             return Err(Error::Gpu(format!("{what}: {e}")));
         }

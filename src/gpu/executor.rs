@@ -11,8 +11,8 @@
 //! groups or pipelines.
 
 use std::num::NonZeroU64;
-use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
+use std::time::{Duration, Instant};
 
 use super::device::{AdapterPolicy, Gpu};
 use super::launch::{check_setups, setup_op, Grid, OpSetup, Res};
@@ -136,6 +136,8 @@ pub struct GpuBackend {
     waypoints: usize,
     n_buffers: usize,
     step_bytes: Vec<u8>,
+    /// Where the staging buffer's map callback reports, kept from one prediction to the next.
+    mapped: MapSignal,
 }
 
 impl GpuBackend {
@@ -319,6 +321,7 @@ impl GpuBackend {
             waypoints: t,
             n_buffers: plan.buffers.len(),
             step_bytes: vec![0u8; n_train.max(1) * SLOT as usize],
+            mapped: MapSignal::default(),
             ctx,
         })
     }
@@ -452,14 +455,11 @@ impl GpuBackend {
     fn submit_and_read<T>(&self, enc: wgpu::CommandEncoder, staging: &wgpu::Buffer, size: u64, read: impl FnOnce(&[u8]) -> T) -> Result<T> {
         let gpu = &self.ctx.gpu;
         let slice = staging.slice(..size);
-        let (tx, rx) = std::sync::mpsc::channel();
         gpu.scope("submitting the prediction", || {
             gpu.queue.submit([enc.finish()]);
-            slice.map_async(wgpu::MapMode::Read, move |r| {
-                let _ = tx.send(r);
-            });
+            slice.map_async(wgpu::MapMode::Read, self.mapped.callback());
         })?;
-        wait_for_map(gpu, &rx)?;
+        wait_for_map(gpu, &self.mapped)?;
         let out = {
             let view = slice.get_mapped_range().map_err(|e| Error::Gpu(e.to_string()))?;
             read(&view)
@@ -606,15 +606,46 @@ impl GpuBackend {
     }
 }
 
+type MapResult = std::result::Result<(), wgpu::BufferAsyncError>;
+
+/// Where a `map_async` callback leaves its result for [`wait_for_map`]. One is kept for all of
+/// a backend's predictions: a channel made per readback allocated on every prediction.
+#[derive(Clone, Default)]
+struct MapSignal(Arc<(Mutex<Option<MapResult>>, Condvar)>);
+
+impl MapSignal {
+    /// The callback for one `map_async`; it clears a result left by an earlier one.
+    fn callback(&self) -> impl FnOnce(MapResult) + Send + 'static {
+        self.slot().take();
+        let signal = self.clone();
+        move |r| {
+            *signal.slot() = Some(r);
+            signal.0 .1.notify_all();
+        }
+    }
+
+    fn slot(&self) -> std::sync::MutexGuard<'_, Option<MapResult>> {
+        // Only whole values are stored, so a panic elsewhere leaves nothing half-written.
+        self.0 .0.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// The callback's result, once it has run, or `None` after `timeout`.
+    fn wait(&self, timeout: Duration) -> Option<MapResult> {
+        let (guard, _) = self.0 .1.wait_timeout_while(self.slot(), timeout, |r| r.is_none()).unwrap_or_else(PoisonError::into_inner);
+        let mut guard = guard;
+        guard.take()
+    }
+}
+
 /// Waits for the GPU, then for the map callback. With a device shared between threads, another
 /// thread's poll may be the one that runs the callback, so it can arrive just after our poll.
-fn wait_for_map(gpu: &Gpu, rx: &std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>) -> Result<()> {
+fn wait_for_map(gpu: &Gpu, mapped: &MapSignal) -> Result<()> {
     gpu.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("waiting for the GPU: {e}")))?;
     gpu.check()?;
-    match rx.recv_timeout(std::time::Duration::from_secs(60)) {
-        Ok(Ok(())) => Ok(()),
-        Ok(Err(e)) => Err(Error::Gpu(format!("mapping the readback buffer: {e}"))),
-        Err(_) => {
+    match mapped.wait(Duration::from_secs(60)) {
+        Some(Ok(())) => Ok(()),
+        Some(Err(e)) => Err(Error::Gpu(format!("mapping the readback buffer: {e}"))),
+        None => {
             gpu.check()?;
             Err(Error::Gpu("the readback buffer was not mapped 60 s after the GPU finished".into()))
         }
@@ -785,11 +816,9 @@ pub fn philox_on_gpu(ctx: &GpuContext, seed: u64, counters: &[[u32; 4]]) -> Resu
     enc.copy_buffer_to_buffer(&out, 0, &staging, 0, out_bytes.max(16));
     gpu.queue.submit([enc.finish()]);
     let slice = staging.slice(..);
-    let (tx, rx) = std::sync::mpsc::channel();
-    slice.map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    wait_for_map(gpu, &rx)?;
+    let mapped = MapSignal::default();
+    slice.map_async(wgpu::MapMode::Read, mapped.callback());
+    wait_for_map(gpu, &mapped)?;
     let words: Vec<u32> = bytemuck::cast_slice(&slice.get_mapped_range().map_err(|e| Error::Gpu(e.to_string()))?).to_vec();
     staging.unmap();
     let bits = (0..n).map(|i| words[7 * i..7 * i + 6].try_into().expect("6 words")).collect();
