@@ -16,8 +16,8 @@ pub struct Request<'a> {
     pub noise: &'a Noise,
 }
 
-/// Seconds spent per stage, by the wall clock (on a GPU, whose one submission runs both stages,
-/// the encoder and denoising times are its timestamps', NaN without them).
+/// Seconds spent per stage, by the wall clock (on a GPU, whose stages run while the CPU waits
+/// for their results, the encoder and denoising times are its timestamps', NaN without them).
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct StageTimes {
     /// The conditioning encoder: raster to condition vector and road map.
@@ -28,6 +28,10 @@ pub struct StageTimes {
     pub total_s: f64,
     /// GPU-side times from timestamp queries, when the adapter has them.
     pub gpu: Option<GpuTimes>,
+    /// On a GPU backend: the CPU's part, from the prediction's start to its last submission
+    /// (uploads, recording both passes). The rest of `total_s` is the GPU finishing and the
+    /// readback.
+    pub host_s: Option<f64>,
 }
 
 /// Seconds between the GPU's timestamp queries around the encoder pass and the denoising pass.

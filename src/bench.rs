@@ -80,6 +80,8 @@ pub struct BenchRow {
     /// The encoder's FLOPs over its median time (the convolutions' achieved rate).
     pub encoder_gflops_per_s: f64,
     pub dispatches: Option<usize>,
+    /// GPU backends: the median of the CPU's part up to the last submission (`StageTimes::host_s`).
+    pub host_p50_s: Option<f64>,
     /// PyTorch on the same weights, K and steps, measured right after this row.
     pub peer: Vec<PeerTiming>,
 }
@@ -182,19 +184,20 @@ fn time_rows(predictors: &mut [Predictor], preset: &str, bev: &[f32], k: usize, 
             p.predict_into(bev, &o, &mut out)?;
         }
     }
-    let mut times = vec![(Vec::new(), Vec::new(), Vec::new(), None); predictors.len()];
+    let mut times = vec![(Vec::new(), Vec::new(), Vec::new(), Vec::new(), None); predictors.len()];
     for _ in 0..opts.iters {
-        for (p, (total, enc, den, dispatches)) in predictors.iter_mut().zip(&mut times) {
+        for (p, (total, enc, den, host, dispatches)) in predictors.iter_mut().zip(&mut times) {
             let t = Instant::now();
             p.predict_into(bev, &o, &mut out)?;
             total.push(t.elapsed().as_secs_f64());
             enc.push(out.times.encoder_s);
             den.push(out.times.denoise_s);
+            host.extend(out.times.host_s);
             *dispatches = out.dispatches;
         }
     }
     Ok((predictors.iter().zip(times))
-        .map(|(p, (total, enc, den, dispatches))| {
+        .map(|(p, (total, enc, den, host, dispatches))| {
             let flops = prediction_flops(p.plan(), k, n);
             let p50 = quantile(&total, 0.5);
             BenchRow {
@@ -213,6 +216,7 @@ fn time_rows(predictors: &mut [Predictor], preset: &str, bev: &[f32], k: usize, 
                 gflops_per_s: flops / p50 / 1e9,
                 encoder_gflops_per_s: 2.0 * Plan::macs(&p.plan().encoder, k) as f64 / quantile(&enc, 0.5) / 1e9,
                 dispatches,
+                host_p50_s: (!host.is_empty()).then(|| quantile(&host, 0.5)),
                 peer: Vec::new(),
             }
         })

@@ -946,7 +946,7 @@ impl Backend for CpuBackend {
             Some(m) => refill(out.mode_logits.get_or_insert_with(Vec::new), &self.bufs[m.logits][..m.modes]),
             None => out.mode_logits = None,
         }
-        out.times = StageTimes { encoder_s, denoise_s: total_s - encoder_s, total_s, gpu: None };
+        out.times = StageTimes { encoder_s, denoise_s: total_s - encoder_s, total_s, gpu: None, host_s: None };
         out.dispatches = None;
         Ok(())
     }

@@ -79,6 +79,15 @@ fn paper_10_steps_matches_pytorch_and_cpu_on_gpu() {
     let load_s = t.elapsed().as_secs_f64();
     let out = p.predict(&bev, &opts).unwrap();
     g.check(&out, "gpu, seeded noise");
+    // The two submissions' timestamps: each pass's GPU time is positive, and together they fit
+    // inside the wall time, as does the CPU's part up to the last submission.
+    let host_s = out.times.host_s.expect("a GPU prediction reports its CPU part");
+    assert!(host_s > 0.0 && host_s < out.times.total_s, "host part {host_s} s of {} s", out.times.total_s);
+    if gpu::test_context().unwrap().gpu.timestamps {
+        let t = out.times.gpu.as_ref().expect("the adapter has timestamp queries, so the stages have GPU times");
+        assert!(t.encoder_s > 0.0 && t.denoise_s > 0.0, "{t:?}");
+        assert!(t.encoder_s + t.denoise_s < out.times.total_s, "GPU {t:?} against a wall time of {} s", out.times.total_s);
+    }
     let mut cpu = g.predictor(BackendChoice::Cpu);
     let want = cpu.predict(&bev, &opts).unwrap();
     let d = max_traj_diff(&out, &want);
@@ -86,7 +95,7 @@ fn paper_10_steps_matches_pytorch_and_cpu_on_gpu() {
     let plan = p.plan();
     let gflop = 2.0 * topodiffuser::plan::Plan::macs(&plan.encoder, 5) as f64 / 1e9;
     println!(
-        "paper K=5 N=10 on {}: load {load_s:.2} s, predict wall {:.3} s (gpu encoder {:?} s, denoise {:?} s), {} dispatches, \
+        "paper K=5 N=10 on {}: load {load_s:.2} s, predict wall {:.3} s (host part {host_s:.4} s; gpu encoder {:?} s, denoise {:?} s), {} dispatches, \
          encoder {:.1} GFLOP/s; cpu: wall {:.3} s (encoder {:.3} s, denoise {:.3} s); max |Δtraj| {d:.1e} m",
         p.backend_name(),
         out.times.total_s,

@@ -36,8 +36,9 @@ fn per_kernel_gpu_times() {
     let step_gflop = 2.0 * topodiffuser::plan::Plan::macs(&plan.step, rows) as f64 / 1e9;
     println!("{preset} K={rows} N={steps} on {}: {} dispatches", gpu.name(), g.dispatches.unwrap());
     println!(
-        "  gpu: wall {:.3} s; timestamps encoder {:.3} s ({:.2} GFLOP/s), denoise {:.3} s ({:.2} GFLOP/s)",
+        "  gpu: wall {:.3} s, host part {:.4} s; timestamps encoder {:.3} s ({:.2} GFLOP/s), denoise {:.3} s ({:.2} GFLOP/s)",
         g.times.total_s,
+        g.times.host_s.unwrap_or(f64::NAN),
         g.times.encoder_s,
         enc_gflop / g.times.encoder_s,
         g.times.denoise_s,

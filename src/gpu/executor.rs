@@ -5,10 +5,10 @@
 //! buffer, each op gets its 256-byte slot in one uniform buffer and one bind group, and every
 //! pipeline is compiled. A prediction only writes the BEV, the per-step uniforms (DDPM
 //! coefficients and timestep, rows, seed) and, for supplied noise, the noise buffer with
-//! `queue.write_buffer`, records one command buffer (an encoder pass and a denoising pass, each
-//! with timestamp writes when the adapter has them, then copies of every result into one staging
-//! buffer), submits it once and maps that staging buffer once. It creates no buffers, bind
-//! groups or pipelines.
+//! `queue.write_buffer`, records and submits the encoder pass, then records and submits the
+//! denoising pass while the GPU runs the first (each pass with timestamp writes when the adapter
+//! has them; the second command buffer ends with copies of every result into one staging
+//! buffer), and maps that staging buffer once. It creates no buffers, bind groups or pipelines.
 
 use std::num::NonZeroU64;
 use std::sync::{Arc, Condvar, Mutex, PoisonError};
@@ -403,45 +403,52 @@ impl GpuBackend {
 
     /// Records the encoder pass and the denoising pass (init, `steps` steps, finish).
     fn record(&self, enc: &mut wgpu::CommandEncoder, rows: usize, steps: usize, stages: Stages) -> usize {
+        self.record_encoder(enc, rows, stages) + self.record_denoise(enc, rows, steps, stages)
+    }
+
+    /// The timestamp writes of the pass whose first query is `begin`.
+    fn timestamps(&self, begin: u32) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
+        self.queries.as_ref().map(|(qs, _)| wgpu::ComputePassTimestampWrites {
+            query_set: qs,
+            beginning_of_pass_write_index: Some(begin),
+            end_of_pass_write_index: Some(begin + 1),
+        })
+    }
+
+    /// Records the encoder pass (empty unless `stages.encoder`); returns its dispatch count.
+    fn record_encoder(&self, enc: &mut wgpu::CommandEncoder, rows: usize, stages: Stages) -> usize {
         let mut count = 0;
-        let launch = |pass: &mut wgpu::ComputePass, d: &Dispatch, count: &mut usize| {
-            let [x, y, z] = d.grid.dims(rows);
-            pass.set_pipeline(&d.pipeline);
-            pass.set_bind_group(0, &d.bind_group, &[]);
-            pass.dispatch_workgroups(x, y, z);
-            *count += 1;
-        };
-        let ts = |begin: u32| {
-            self.queries.as_ref().map(|(qs, _)| wgpu::ComputePassTimestampWrites {
-                query_set: qs,
-                beginning_of_pass_write_index: Some(begin),
-                end_of_pass_write_index: Some(begin + 1),
-            })
-        };
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("encoder"), timestamp_writes: ts(0) });
-            pass.set_bind_group(1, &self.step_bind_group, &[0]);
-            if stages.encoder {
-                for d in &self.encoder_ops {
-                    launch(&mut pass, d, &mut count);
-                }
+        let mut pass =
+            enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("encoder"), timestamp_writes: self.timestamps(0) });
+        pass.set_bind_group(1, &self.step_bind_group, &[0]);
+        if stages.encoder {
+            for d in &self.encoder_ops {
+                launch(&mut pass, d, rows, &mut count);
             }
         }
+        count
+    }
+
+    /// Records the denoising pass (init, `steps` steps, finish, as `stages` says) and the
+    /// resolve of both passes' timestamps; returns its dispatch count.
+    fn record_denoise(&self, enc: &mut wgpu::CommandEncoder, rows: usize, steps: usize, stages: Stages) -> usize {
+        let mut count = 0;
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("denoise"), timestamp_writes: ts(2) });
+            let mut pass =
+                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("denoise"), timestamp_writes: self.timestamps(2) });
             pass.set_bind_group(1, &self.step_bind_group, &[0]);
             if stages.init {
-                launch(&mut pass, &self.init, &mut count);
+                launch(&mut pass, &self.init, rows, &mut count);
             }
             for j in 0..steps {
                 pass.set_bind_group(1, &self.step_bind_group, &[(j as u64 * SLOT) as u32]);
                 for d in &self.step_ops {
-                    launch(&mut pass, d, &mut count);
+                    launch(&mut pass, d, rows, &mut count);
                 }
             }
             if stages.finish {
                 for d in &self.finish_ops {
-                    launch(&mut pass, d, &mut count);
+                    launch(&mut pass, d, rows, &mut count);
                 }
             }
         }
@@ -453,12 +460,23 @@ impl GpuBackend {
 
     /// Submits `enc`, maps `staging[..size]` and hands its bytes to `read`.
     fn submit_and_read<T>(&self, enc: wgpu::CommandEncoder, staging: &wgpu::Buffer, size: u64, read: impl FnOnce(&[u8]) -> T) -> Result<T> {
+        self.submit_for_read(enc, staging, size)?;
+        self.read_mapped(staging, size, read)
+    }
+
+    /// Submits `enc` and asks for `staging[..size]` to be mapped once it has run.
+    fn submit_for_read(&self, enc: wgpu::CommandEncoder, staging: &wgpu::Buffer, size: u64) -> Result<()> {
         let gpu = &self.ctx.gpu;
-        let slice = staging.slice(..size);
         gpu.scope("submitting the prediction", || {
             gpu.queue.submit([enc.finish()]);
-            slice.map_async(wgpu::MapMode::Read, self.mapped.callback());
-        })?;
+            staging.slice(..size).map_async(wgpu::MapMode::Read, self.mapped.callback());
+        })
+    }
+
+    /// Waits for [`Self::submit_for_read`]'s mapping and hands the bytes to `read`.
+    fn read_mapped<T>(&self, staging: &wgpu::Buffer, size: u64, read: impl FnOnce(&[u8]) -> T) -> Result<T> {
+        let gpu = &self.ctx.gpu;
+        let slice = staging.slice(..size);
         wait_for_map(gpu, &self.mapped)?;
         let out = {
             let view = slice.get_mapped_range().map_err(|e| Error::Gpu(e.to_string()))?;
@@ -606,6 +624,15 @@ impl GpuBackend {
     }
 }
 
+/// Records one dispatch of `d` for `rows` rows.
+fn launch(pass: &mut wgpu::ComputePass, d: &Dispatch, rows: usize, count: &mut usize) {
+    let [x, y, z] = d.grid.dims(rows);
+    pass.set_pipeline(&d.pipeline);
+    pass.set_bind_group(0, &d.bind_group, &[]);
+    pass.dispatch_workgroups(x, y, z);
+    *count += 1;
+}
+
 type MapResult = std::result::Result<(), wgpu::BufferAsyncError>;
 
 /// Where a `map_async` callback leaves its result for [`wait_for_map`]. One is kept for all of
@@ -684,8 +711,16 @@ impl Backend for GpuBackend {
         let (device, queue) = self.ctx.gpu.clone_handles();
         queue.write_buffer(&self.bufs[plan.bev], 0, bytemuck::cast_slice(bev));
 
-        let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("prediction") });
-        let dispatches = self.record(&mut enc, rows, steps, Stages::ALL);
+        // Two submissions: the encoder pass (with the uploads above) goes to the GPU before the
+        // denoising pass, which is most of the dispatches, is recorded, so that recording it
+        // overlaps the encoder's run instead of delaying it (wgpu records a dispatch in a few
+        // µs of CPU, ≈ 440 of them at K = 5 and 10 steps). An error of the first submission
+        // is caught with the second's (`Gpu::scope`, `Gpu::check`).
+        let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("encoder") });
+        let mut dispatches = self.record_encoder(&mut enc, rows, Stages::ALL);
+        queue.submit([enc.finish()]);
+        let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("denoise") });
+        dispatches += self.record_denoise(&mut enc, rows, steps, Stages::ALL);
         let rb = self.readback;
         let t = self.waypoints;
         let per = (rows * 2 * t * 4) as u64;
@@ -711,7 +746,9 @@ impl Backend for GpuBackend {
             refill(dst, bytemuck::cast_slice(&bytes[off as usize..(off + len) as usize]))
         };
         let has_logits = plan.mtp.is_some();
-        let gpu_times = self.submit_and_read(enc, &self.staging, rb.size, |b| {
+        self.submit_for_read(enc, &self.staging, rb.size)?;
+        let host_s = start.elapsed().as_secs_f64();
+        let gpu_times = self.read_mapped(&self.staging, rb.size, |b| {
             let ts: Option<[u64; 4]> = has_ts.then(|| {
                 let mut v = [0u64; 4];
                 for (i, x) in v.iter_mut().enumerate() {
@@ -738,9 +775,9 @@ impl Backend for GpuBackend {
             gpu_times
         })?;
         let total_s = start.elapsed().as_secs_f64();
-        // One submission: the stages can only be told apart by the GPU's own timestamps.
+        // The stages run on the GPU while the CPU waits: only its timestamps tell them apart.
         let (encoder_s, denoise_s) = gpu_times.as_ref().map_or((f64::NAN, f64::NAN), |g| (g.encoder_s, g.denoise_s));
-        out.times = StageTimes { encoder_s, denoise_s, total_s, gpu: gpu_times };
+        out.times = StageTimes { encoder_s, denoise_s, total_s, gpu: gpu_times, host_s: Some(host_s) };
         out.dispatches = Some(dispatches);
         Ok(())
     }
