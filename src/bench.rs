@@ -42,15 +42,51 @@ pub struct BenchOptions {
     /// of our configurations (eager, and torch.compile when `peer_compile`).
     pub peer: Option<PathBuf>,
     pub peer_compile: bool,
+    /// Where the peer runs PyTorch: `cpu` (with the 2 threads of this machine's issue) or
+    /// `cuda` (a GPU's peer, for the `gpu` rows on a real card).
+    pub peer_device: PeerDevice,
     /// Only these K get the torch.compile peer (each run compiles afresh, minutes on 2 cores);
     /// empty: every K.
     pub peer_compile_samples: Vec<usize>,
+}
+
+/// Where the PyTorch peer runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PeerDevice {
+    #[default]
+    Cpu,
+    Cuda,
+}
+
+impl PeerDevice {
+    /// The name `train/bench_peer.py --device` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            PeerDevice::Cpu => "cpu",
+            PeerDevice::Cuda => "cuda",
+        }
+    }
+}
+
+impl std::str::FromStr for PeerDevice {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "cpu" => Ok(PeerDevice::Cpu),
+            "cuda" => Ok(PeerDevice::Cuda),
+            other => Err(crate::error::Error::arg("peer-device", format!("expected cpu or cuda, got `{other}`"))),
+        }
+    }
 }
 
 /// The PyTorch peer's timing of one configuration.
 #[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct PeerTiming {
     pub mode: String,
+    /// `cpu` or `cuda` (absent in a failure line from before the device was known).
+    #[serde(default)]
+    pub device: Option<String>,
     pub p50_s: Option<f64>,
     pub p99_s: Option<f64>,
     pub max_s: Option<f64>,
@@ -94,9 +130,16 @@ fn run_peer(python: &Path, weights: &Path, k: usize, n: usize, opts: &BenchOptio
         .arg("--weights")
         .arg(weights)
         .args(["--samples", &k.to_string(), "--steps", &n.to_string(), "--iters", &opts.iters.to_string()])
-        .args(["--warmup", &opts.warmup.max(1).to_string(), "--mode", mode])
+        .args(["--warmup", &opts.warmup.max(1).to_string(), "--mode", mode, "--device", opts.peer_device.name()])
         .output();
-    let failed = |e: String| PeerTiming { mode: mode.into(), p50_s: None, p99_s: None, max_s: None, error: Some(e) };
+    let failed = |e: String| PeerTiming {
+        mode: mode.into(),
+        device: Some(opts.peer_device.name().into()),
+        p50_s: None,
+        p99_s: None,
+        max_s: None,
+        error: Some(e),
+    };
     match out {
         Err(e) => failed(format!("cannot run {}: {e}", python.display())),
         Ok(o) => {

@@ -381,6 +381,8 @@ fn bench_and_dataset_refuse_empty_or_meaningless_settings() {
         (&["bench", "--presets", "compact", "--samples", "1", "--steps", "2,0"], &["argument steps", "got 0"]),
         (&["bench", "--peer-compile"], &["argument peer-compile:", "--peer"]),
         (&["bench", "--peer-compile-samples", "5"], &["argument peer-compile-samples", "--peer-compile"]),
+        (&["bench", "--peer-device", "cuda"], &["argument peer-device:", "--peer"]),
+        (&["bench", "--peer", "python3", "--peer-device", "tpu"], &["argument peer-device:", "cpu or cuda", "`tpu`"]),
         (&["dataset", "--out", "/nonexistent-dir/never", "--stride", "0"], &["stride", "at least 1"]),
     ] {
         let (ok, stdout, stderr) = run(args);

@@ -1,11 +1,13 @@
 """The PyTorch peer of `topodiffuser bench`: times a full prediction of the same weights.
 
 Usage: bench_peer.py --weights W.safetensors --samples K --steps N [--iters 20] [--warmup 2]
-       [--mode eager|compile] [--threads 2]
-Prints one JSON line: {"mode", "samples", "steps", "iters", "p50_s", "p99_s", "max_s", "encoder_p50_s"}.
-Eager runs train/model.py under torch.inference_mode with diffusers' DDPMScheduler, exactly like
-the goldens; `compile` wraps the encoder and the U-Net in torch.compile (reported as an error
-line if compilation fails on this machine).
+       [--mode eager|compile] [--threads 2] [--device cpu|cuda]
+Prints one JSON line: {"mode", "device", "samples", "steps", "iters", "p50_s", "p99_s", "max_s",
+"encoder_p50_s"}. Eager runs train/model.py under torch.inference_mode with diffusers'
+DDPMScheduler, exactly like the goldens; `compile` wraps the encoder and the U-Net in
+torch.compile (reported as an error line if compilation fails on this machine). With `--device
+cuda` the network, its inputs and the noise live on the GPU, and each timed span ends with
+torch.cuda.synchronize(), so it holds the GPU's work and not only its launch.
 """
 
 import argparse
@@ -53,44 +55,56 @@ def main():
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--mode", choices=["eager", "compile"], default="eager")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.device == "cuda" and not torch.cuda.is_available():
+        print(json.dumps({"mode": a.mode, "device": a.device, "error": "torch sees no CUDA device"}))
+        return
+    dev = torch.device(a.device)
     net, cfg = load_weights(Path(a.weights))
+    net = net.to(dev)
     h, w, t = cfg["bev"]["height"], cfg["bev"]["width"], cfg["waypoints"]
     g = torch.Generator().manual_seed(0)
-    bev = torch.randn(1, 5, h, w, generator=g)
-    x_t = torch.randn(a.samples, t, 2, generator=g)
-    z = torch.randn(a.steps, a.samples, t, 2, generator=g)
+    bev = torch.randn(1, 5, h, w, generator=g).to(dev)
+    x_t = torch.randn(a.samples, t, 2, generator=g).to(dev)
+    z = torch.randn(a.steps, a.samples, t, 2, generator=g).to(dev)
+
+    def now():
+        if a.device == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter()
+
     if a.mode == "compile":
         try:
             net.backbone = torch.compile(net.backbone)
             net.header.waypoint_predictor.noise_pred_net = torch.compile(net.header.waypoint_predictor.noise_pred_net)
         except Exception as e:  # noqa: BLE001
-            print(json.dumps({"mode": a.mode, "error": str(e)[:200]}))
+            print(json.dumps({"mode": a.mode, "device": a.device, "error": str(e)[:200]}))
             return
     sched = M.make_scheduler(cfg)
     times, enc = [], []
     with torch.inference_mode():
         if a.mode == "compile":  # compilation happens on the first call: report its failure as a row
             try:
-                t0 = time.perf_counter()
+                t0 = now()
                 net.sample(bev, a.samples, a.steps, x_t, z, scheduler=sched)
-                compile_s = time.perf_counter() - t0
+                compile_s = now() - t0
             except Exception as e:  # noqa: BLE001
-                print(json.dumps({"mode": a.mode, "error": f"{type(e).__name__}: {str(e)[:200]}"}))
+                print(json.dumps({"mode": a.mode, "device": a.device, "error": f"{type(e).__name__}: {str(e)[:200]}"}))
                 return
             print(f"torch.compile: first call {compile_s:.1f} s", file=sys.stderr)
         for i in range(a.warmup + a.iters):
-            t0 = time.perf_counter()
+            t0 = now()
             net.encode(bev)
-            t1 = time.perf_counter()
+            t1 = now()
             net.sample(bev, a.samples, a.steps, x_t, z, scheduler=sched)
-            t2 = time.perf_counter()
+            t2 = now()
             if i >= a.warmup:
                 # `sample` encodes again, so the prediction's time is t2 - t1.
                 times.append(t2 - t1)
                 enc.append(t1 - t0)
-    print(json.dumps({"mode": a.mode, "samples": a.samples, "steps": a.steps, "iters": a.iters, "p50_s": quantile(times, 0.5),
+    print(json.dumps({"mode": a.mode, "device": a.device, "samples": a.samples, "steps": a.steps, "iters": a.iters, "p50_s": quantile(times, 0.5),
                       "p99_s": quantile(times, 0.99), "max_s": max(times), "encoder_p50_s": quantile(enc, 0.5)}))
 
 

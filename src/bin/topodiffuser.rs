@@ -159,6 +159,10 @@ struct BenchArgs {
     /// With --peer, also time torch.compile.
     #[arg(long)]
     peer_compile: bool,
+    /// With --peer, where PyTorch runs: cpu (2 threads) or cuda (the peer of the gpu rows on a
+    /// real card).
+    #[arg(long)]
+    peer_device: Option<String>,
     /// Comma-separated K values that get the torch.compile peer (default: all; each one
     /// compiles afresh, which takes minutes on a small CPU).
     #[arg(long)]
@@ -661,6 +665,10 @@ fn bench(a: BenchArgs) -> Result<()> {
     if a.peer.is_none() && a.peer_compile {
         return Err(Error::arg("peer-compile", "times torch.compile beside the PyTorch peer: give --peer as well"));
     }
+    if a.peer.is_none() && a.peer_device.is_some() {
+        return Err(Error::arg("peer-device", "chooses where the PyTorch peer runs: give --peer as well"));
+    }
+    let peer_device = a.peer_device.as_deref().map(str::parse).transpose()?.unwrap_or_default();
     for path in [&a.json, &a.markdown].into_iter().flatten() {
         ensure_parent(path)?;
     }
@@ -680,6 +688,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         progress: true,
         peer: a.peer,
         peer_compile: a.peer_compile,
+        peer_device,
         peer_compile_samples: a
             .peer_compile_samples
             .as_deref()
@@ -703,7 +712,7 @@ fn bench(a: BenchArgs) -> Result<()> {
              (latency does not depend on their values); {} warm-up and {} timed predictions per row, the rows of a \
              configuration interleaved prediction by prediction; quantiles are nearest-rank over the timed ones. FLOPs \
              are 2 × the plan's multiply-accumulates, as the model defines them (direct convolutions); {convs} The \
-             PyTorch columns (when `--peer` is given) time `train/model.py` on the same weights, K and steps, right \
+             PyTorch columns (when `--peer` is given) time `train/model.py` ({peer}) on the same weights, K and steps, right \
              after our rows (rows marked `f16 denoiser weights`, from `--denoiser-weights`, store the U-Net's weights \
              as half floats, docs/PERFORMANCE.md; rows marked `denoising as a team` or `by rows`, from \
              `--denoise-split`, pin how the two cores share the denoising loop; a configuration's rows share one peer \
@@ -716,6 +725,10 @@ fn bench(a: BenchArgs) -> Result<()> {
             rayon::current_num_threads(),
             a.warmup,
             a.iters,
+            peer = match opts.peer_device {
+                topodiffuser::bench::PeerDevice::Cpu => "PyTorch on the CPU, 2 threads",
+                topodiffuser::bench::PeerDevice::Cuda => "PyTorch on the GPU through CUDA, each timed span ending in a synchronize",
+            },
             convs = match opts.encoder_convs {
                 ConvAlgorithm::Winograd =>
                     "the CPU runs the encoder's 3×3 stride-1 convolutions by Winograd F(4×4, 3×3), which \
