@@ -8,7 +8,7 @@
 //! it: the innermost frame of its backtrace outside the allocator. Dependencies allocate on
 //! their own: on the CPU, the `gemm` crate (its packing buffers and bookkeeping on every call, 5
 //! calls a prediction) and rayon (a block of its job queue per 63 jobs sent into its pool from
-//! outside); on the GPU, wgpu (command encoders, passes, tracking: about 520 a prediction).
+//! outside); on the GPU, wgpu (command encoders, passes, tracking: about 550 a prediction).
 //! The tests run one at a time (`SERIAL`, held from before the predictor is built), so no other
 //! test allocates while one counts; the test harness's own allocations are told apart.
 
