@@ -26,16 +26,19 @@ build() {
     set -e
     cargo build --release --locked
     local tests dev=target/device
-    tests=$(cargo test --release --locked --no-run --test gpu_kernels --test gpu_end_to_end --test gpu_profile 2>&1 |
-        sed -n 's/^ *Executable tests\/\([a-z_]*\)\.rs (\(.*\))$/\1=\2/p')
-    rm -rf "$dev" && mkdir -p "$dev/lib"
+    cargo test --release --locked --no-run --test gpu_kernels --test gpu_end_to_end --test gpu_profile 2> "$dev.log" ||
+        { cat "$dev.log" >&2; exit 1; }
+    tests=$(sed -n 's/^ *Executable tests\/\([a-z_]*\)\.rs (\(.*\))$/\1=\2/p' "$dev.log")
+    [ "$(echo "$tests" | wc -w)" = 3 ] || { echo "expected 3 test binaries in $dev.log, found: $tests" >&2; exit 1; }
+    rm -rf "$dev" && mkdir -p "$dev/lib" && mv "$dev.log" "$dev/build.log"
     # Debug info off, symbols kept: a panic's backtrace still names its functions.
     strip --strip-debug -o "$dev/topodiffuser" target/release/topodiffuser
     for t in $tests; do strip --strip-debug -o "$dev/${t%%=*}" "${t#*=}"; done
     # The device may have NVIDIA's Vulkan driver but no loader; wgpu opens libvulkan.so.1 itself.
     cp -L "$(ldconfig -p | sed -n 's/.*libvulkan\.so\.1 (libc6,x86-64) => //p' | head -1)" "$dev/lib/libvulkan.so.1"
-    # The test binaries find their fixtures under the path they were built in.
-    pwd > "$dev/manifest_dir"
+    # The test binaries find their fixtures under the path they were built in (CARGO_MANIFEST_DIR,
+    # the physical path).
+    pwd -P > "$dev/manifest_dir"
     # The device's Python has torch but not diffusers, which the PyTorch peer's sampler is
     # (the goldens' version); its own needs are there.
     python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
@@ -54,8 +57,9 @@ part() {
     echo "== $name: $*" | tee -a "$W/summary.txt"
     timeout --kill-after=10 "$limit" "$@" > "$W/$name.txt" 2>&1
     local rc=$?
-    echo "   exit $rc$([ $rc = 124 ] && echo " (over ${limit}s)")" | tee -a "$W/summary.txt"
+    echo "   exit $rc$( (( rc == 124 || rc == 137 )) && echo " (over ${limit}s)")" | tee -a "$W/summary.txt"
     pack
+    return $rc
 }
 
 pack() {
@@ -122,7 +126,11 @@ run() {
     environment > "$W/environment.txt" 2>&1
     tee -a "$W/summary.txt" < "$W/environment.txt"
 
-    if ! ldconfig -p | grep -q 'libvulkan\.so\.1 '; then
+    # ldconfig's list is read whole first: `grep -q` on a pipe could end it early (SIGPIPE), and
+    # pipefail would count that as no match.
+    local libs
+    libs=$(ldconfig -p)
+    if ! grep -q 'libvulkan\.so\.1 ' <<< "$libs"; then
         echo "no Vulkan loader here: using the one from the build machine" | tee -a "$W/summary.txt"
         export LD_LIBRARY_PATH="$dev/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
     fi
@@ -138,14 +146,17 @@ run() {
     export TOPODIFFUSER_REQUIRE_GPU=1 RUST_BACKTRACE=1
     local cli="$dev/topodiffuser"
     part adapters 20 "$cli" adapters
+    local adapters_rc=$? auto
     grep -v XDG_RUNTIME_DIR "$W/adapters.txt" | tee -a "$W/summary.txt"
+    auto=$(sed -n 's/^--backend auto opens: //p' "$W/adapters.txt")
     if [ "$quick" = quick ]; then
         part bench_gpu 300 "$cli" bench --backends gpu --presets compact --samples 1,5 --steps 10 --warmup 1 --iters 3 \
             --json "$W/bench_gpu.json" --markdown "$W/BENCHMARKS_gpu.md"
         part gpu_kernels 600 "$dev/gpu_kernels"
         part gpu_profile 300 env PRESET=compact ROWS=5 STEPS=10 "$dev/gpu_profile" --ignored --nocapture
-    elif grep -q '^--backend auto opens: none' "$W/adapters.txt"; then
-        # No real GPU: nothing below would measure one. Keep what the loader says, and stop.
+    elif [ "$adapters_rc" != 0 ] || [ -z "$auto" ] || [[ $auto == none* ]]; then
+        # No real GPU (or no answer): nothing below would measure one. Keep what the loader
+        # says, and stop.
         VK_LOADER_DEBUG=error,warn,info timeout 20 "$cli" adapters > "$W/adapters_loader_debug.txt" 2>&1
         echo "no real GPU adapter: stopped (adapters_loader_debug.txt has the Vulkan loader's log)" | tee -a "$W/summary.txt"
         pack

@@ -16,8 +16,8 @@ pub struct Request<'a> {
     pub noise: &'a Noise,
 }
 
-/// Seconds spent per stage, by the wall clock (on a GPU, whose stages run while the CPU waits
-/// for their results, the encoder and denoising times are its timestamps', NaN without them).
+/// Seconds spent per stage, by the wall clock (on a GPU, where the CPU only records and submits
+/// the stages, the encoder and denoising times are the GPU's timestamps', NaN without them).
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct StageTimes {
     /// The conditioning encoder: raster to condition vector and road map.

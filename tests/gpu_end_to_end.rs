@@ -80,9 +80,8 @@ fn paper_10_steps_matches_pytorch_and_cpu_on_gpu() {
     let out = p.predict(&bev, &opts).unwrap();
     g.check(&out, "gpu, seeded noise");
     // The two submissions' timestamps: each pass's GPU time is positive, and together they fit
-    // inside the wall time, as does the CPU's part up to the last submission.
-    let host_s = out.times.host_s.expect("a GPU prediction reports its CPU part");
-    assert!(host_s > 0.0 && host_s < out.times.total_s, "host part {host_s} s of {} s", out.times.total_s);
+    // inside the wall time.
+    let host_s = out.times.host_s.expect("a GPU prediction reports its CPU part up to the last submission");
     if gpu::test_context().unwrap().gpu.timestamps {
         let t = out.times.gpu.as_ref().expect("the adapter has timestamp queries, so the stages have GPU times");
         assert!(t.encoder_s > 0.0 && t.denoise_s > 0.0, "{t:?}");

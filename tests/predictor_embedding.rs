@@ -70,15 +70,17 @@ fn owner(trace: &str) -> &'static AtomicUsize {
         .unwrap_or(&OURS)
 }
 
+/// Counts one allocation, unless this thread is classifying one already, or panicking: a panic
+/// hook holds std's backtrace lock while it allocates, and capturing here would wait for it.
 fn count() {
-    if COUNTING.load(Ordering::Relaxed) && !CLASSIFYING.with(|c| c.replace(true)) {
+    if COUNTING.load(Ordering::Relaxed) && !std::thread::panicking() && !CLASSIFYING.with(|c| c.replace(true)) {
         let trace = Backtrace::force_capture().to_string();
         let counter = owner(&trace);
         if trace.contains("topodiffuser::") {
             RESOLVED.fetch_add(1, Ordering::Relaxed);
         }
         if counter.fetch_add(1, Ordering::Relaxed) == 0 && std::ptr::eq(counter, &OURS) {
-            *FIRST_OURS.lock().unwrap() = trace;
+            *FIRST_OURS.lock().unwrap_or_else(PoisonError::into_inner) = trace;
         }
         CLASSIFYING.with(|c| c.set(false));
     }
@@ -109,6 +111,22 @@ unsafe impl GlobalAlloc for Counting {
 
 #[global_allocator]
 static ALLOCATOR: Counting = Counting;
+
+/// Counting is on while one lives: it stops when dropped, also when a panic unwinds the loop.
+struct CountingOn;
+
+impl CountingOn {
+    fn start() -> Self {
+        COUNTING.store(true, Ordering::SeqCst);
+        CountingOn
+    }
+}
+
+impl Drop for CountingOn {
+    fn drop(&mut self) {
+        COUNTING.store(false, Ordering::SeqCst);
+    }
+}
 
 /// What a counted prediction loop allocated, by owner.
 struct Counts {
@@ -154,14 +172,14 @@ fn counted_loop(backend: BackendChoice, rounds: u64) -> Counts {
         }
         frame(&mut predictor, &supplied);
         let mut predictions = 0;
-        COUNTING.store(true, Ordering::SeqCst);
+        let counting = CountingOn::start();
         for seed in 1..=rounds {
             for opts in [&opts(1, seed), &opts(5, seed), &supplied] {
                 frame(&mut predictor, opts);
                 predictions += 1;
             }
         }
-        COUNTING.store(false, Ordering::SeqCst);
+        drop(counting);
         // The loop's results are what it asked for.
         assert_eq!(out.trajectories.len(), 3);
         assert!(out.trajectories.iter().all(|t| t.len() == predictor.config().waypoints));
@@ -175,14 +193,8 @@ fn counted_loop(backend: BackendChoice, rounds: u64) -> Counts {
 /// Fails on any allocation of this crate's in `c` (and on backtraces without symbols).
 fn assert_none_of_ours(c: &Counts) {
     assert!(RESOLVED.load(Ordering::SeqCst) > 0, "no backtrace names this crate: without symbols the count proves nothing");
-    assert_eq!(
-        c.ours,
-        0,
-        "{} predictions allocated {} times in this crate; the first:\n{}",
-        c.predictions,
-        c.ours,
-        FIRST_OURS.lock().unwrap()
-    );
+    let first = FIRST_OURS.lock().unwrap_or_else(PoisonError::into_inner).clone();
+    assert_eq!(c.ours, 0, "{} predictions allocated {} times in this crate; the first:\n{first}", c.predictions, c.ours);
 }
 
 #[test]

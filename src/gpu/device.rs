@@ -144,13 +144,14 @@ impl AdapterReport {
     }
 }
 
-/// Every adapter wgpu finds on every backend, GL included (which [`select_adapter`] enumerates
-/// only when no other backend has an admissible one), best ranked first.
+/// Every adapter wgpu finds on every backend, in the order [`select_adapter`] prefers them with
+/// [`AdapterPolicy::Any`] and no name filter: GL ones last, since it takes a GL adapter only where
+/// no other backend has one; within each, by type, then backend.
 pub fn survey() -> Vec<AdapterReport> {
     let mut all = pollster::block_on(instance(wgpu::Backends::all()).enumerate_adapters(wgpu::Backends::all()));
     all.sort_by_key(|a| {
         let i = a.get_info();
-        (type_rank(i.device_type), backend_rank(i.backend))
+        (i.backend == wgpu::Backend::Gl, type_rank(i.device_type), backend_rank(i.backend))
     });
     all.iter().map(AdapterReport::of).collect()
 }

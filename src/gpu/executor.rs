@@ -638,29 +638,45 @@ type MapResult = std::result::Result<(), wgpu::BufferAsyncError>;
 /// Where a `map_async` callback leaves its result for [`wait_for_map`]. One is kept for all of
 /// a backend's predictions: a channel made per readback allocated on every prediction.
 #[derive(Clone, Default)]
-struct MapSignal(Arc<(Mutex<Option<MapResult>>, Condvar)>);
+struct MapSignal(Arc<(Mutex<MapSlot>, Condvar)>);
+
+/// The latest mapping asked for (its number) and its result, once its callback has run.
+#[derive(Default)]
+struct MapSlot {
+    mapping: u64,
+    result: Option<MapResult>,
+}
 
 impl MapSignal {
-    /// The callback for one `map_async`; it clears a result left by an earlier one.
+    /// The callback for a new `map_async`. A callback of an earlier mapping (one given up on
+    /// after a timeout or an error, that runs late) finds a newer number and leaves the slot be.
     fn callback(&self) -> impl FnOnce(MapResult) + Send + 'static {
-        self.slot().take();
+        let mapping = {
+            let mut slot = self.slot();
+            slot.mapping += 1;
+            slot.result = None;
+            slot.mapping
+        };
         let signal = self.clone();
         move |r| {
-            *signal.slot() = Some(r);
-            signal.0 .1.notify_all();
+            let mut slot = signal.slot();
+            if slot.mapping == mapping {
+                slot.result = Some(r);
+                signal.0 .1.notify_all();
+            }
         }
     }
 
-    fn slot(&self) -> std::sync::MutexGuard<'_, Option<MapResult>> {
+    fn slot(&self) -> std::sync::MutexGuard<'_, MapSlot> {
         // Only whole values are stored, so a panic elsewhere leaves nothing half-written.
         self.0 .0.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
-    /// The callback's result, once it has run, or `None` after `timeout`.
+    /// The latest mapping's result, once its callback has run, or `None` after `timeout`.
     fn wait(&self, timeout: Duration) -> Option<MapResult> {
-        let (guard, _) = self.0 .1.wait_timeout_while(self.slot(), timeout, |r| r.is_none()).unwrap_or_else(PoisonError::into_inner);
-        let mut guard = guard;
-        guard.take()
+        let cv = &self.0 .1;
+        let (mut slot, _) = cv.wait_timeout_while(self.slot(), timeout, |s| s.result.is_none()).unwrap_or_else(PoisonError::into_inner);
+        slot.result.take()
     }
 }
 
