@@ -878,3 +878,26 @@ pub fn philox_on_gpu(ctx: &GpuContext, seed: u64, counters: &[[u32; 4]]) -> Resu
     let normals = (0..n).map(|i| f32::from_bits(words[7 * i + 6])).collect();
     Ok((bits, normals))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A readback's result reaches the wait for it, and a late callback of an earlier mapping
+    /// (one given up on) does not stand in for the next one's.
+    #[test]
+    fn a_map_signal_answers_only_its_latest_mapping() {
+        let signal = MapSignal::default();
+        let abandoned = signal.callback();
+        let latest = signal.callback();
+        abandoned(Ok(()));
+        assert!(signal.wait(Duration::from_millis(20)).is_none(), "the abandoned mapping's callback answered the latest");
+        let waiter = {
+            let signal = signal.clone();
+            std::thread::spawn(move || signal.wait(Duration::from_secs(10)))
+        };
+        latest(Ok(()));
+        assert!(matches!(waiter.join().unwrap(), Some(Ok(()))), "the latest mapping's result did not reach its wait");
+        assert!(signal.wait(Duration::from_millis(1)).is_none(), "a result is taken once");
+    }
+}
