@@ -22,6 +22,11 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 ARCHIVE=target/device.tar.xz
 
+# The path ldconfig knows for the 64-bit library matching the regular expression $1, if any.
+library_path() {
+    ldconfig -p | sed -n "s/.*$1 (libc6,x86-64) => //p" | head -1
+}
+
 build() {
     set -e
     cargo build --release --locked
@@ -35,7 +40,7 @@ build() {
     strip --strip-debug -o "$dev/topodiffuser" target/release/topodiffuser
     for t in $tests; do strip --strip-debug -o "$dev/${t%%=*}" "${t#*=}"; done
     # The device may have NVIDIA's Vulkan driver but no loader; wgpu opens libvulkan.so.1 itself.
-    cp -L "$(ldconfig -p | sed -n 's/.*libvulkan\.so\.1 (libc6,x86-64) => //p' | head -1)" "$dev/lib/libvulkan.so.1"
+    cp -L "$(library_path 'libvulkan\.so\.1')" "$dev/lib/libvulkan.so.1"
     # The test binaries find their fixtures under the path they were built in (CARGO_MANIFEST_DIR,
     # the physical path).
     pwd -P > "$dev/manifest_dir"
@@ -97,7 +102,7 @@ nvidia_driver() {
             return
         fi
     done
-    lib=$(ldconfig -p | sed -n 's/.*libGLX_nvidia\.so\.0 (libc6,x86-64) => //p' | head -1)
+    lib=$(library_path 'libGLX_nvidia\.so\.0')
     [ -z "$lib" ] && for d in /usr/local/nvidia/lib64 /usr/local/nvidia/lib; do
         [ -f "$d/libGLX_nvidia.so.0" ] && lib="$d/libGLX_nvidia.so.0" && break
     done
@@ -126,11 +131,7 @@ run() {
     environment > "$W/environment.txt" 2>&1
     tee -a "$W/summary.txt" < "$W/environment.txt"
 
-    # ldconfig's list is read whole first: `grep -q` on a pipe could end it early (SIGPIPE), and
-    # pipefail would count that as no match.
-    local libs
-    libs=$(ldconfig -p)
-    if ! grep -q 'libvulkan\.so\.1 ' <<< "$libs"; then
+    if [ -z "$(library_path 'libvulkan\.so\.1')" ]; then
         echo "no Vulkan loader here: using the one from the build machine" | tee -a "$W/summary.txt"
         export LD_LIBRARY_PATH="$dev/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
     fi

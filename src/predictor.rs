@@ -353,9 +353,7 @@ impl Predictor {
         std::mem::swap(&mut out.cond, &mut raw.cond);
         out.mode_probs = None;
         out.times = raw.times.clone();
-        if out.backend != self.backend_name {
-            out.backend.clone_from(&self.backend_name);
-        }
+        out.backend.clone_from(&self.backend_name);
         out.dispatches = raw.dispatches;
         Ok(())
     }

@@ -51,6 +51,11 @@ fn backend_rank(b: wgpu::Backend) -> u32 {
     }
 }
 
+/// How [`select_adapter`] orders admissible adapters: by type, then backend (lower first).
+fn rank(info: &wgpu::AdapterInfo) -> (u32, u32) {
+    (type_rank(info.device_type), backend_rank(info.backend))
+}
+
 fn describe(info: &wgpu::AdapterInfo) -> String {
     format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type)
 }
@@ -106,10 +111,7 @@ pub fn select_adapter(policy: AdapterPolicy, filter: Option<&str>) -> Result<Opt
             )),
         };
     }
-    candidates.sort_by_key(|a| {
-        let i = a.get_info();
-        (type_rank(i.device_type), backend_rank(i.backend))
-    });
+    candidates.sort_by_key(|a| rank(&a.get_info()));
     Ok(candidates.into_iter().next())
 }
 
@@ -151,7 +153,7 @@ pub fn survey() -> Vec<AdapterReport> {
     let mut all = pollster::block_on(instance(wgpu::Backends::all()).enumerate_adapters(wgpu::Backends::all()));
     all.sort_by_key(|a| {
         let i = a.get_info();
-        (i.backend == wgpu::Backend::Gl, type_rank(i.device_type), backend_rank(i.backend))
+        (i.backend == wgpu::Backend::Gl, rank(&i))
     });
     all.iter().map(AdapterReport::of).collect()
 }
