@@ -8,7 +8,8 @@
 #                                    target/device.tar.xz (about 16 MB: the tracked tree is 40 MB,
 #                                    and all that travels must stay under 64 MiB)
 #   benches/real_gpu.sh run [quick]  there: what the machine offers wgpu, the benchmark table, the
-#                                    GPU tests held to their tolerances, the per-kernel profile.
+#                                    GPU tests held to their tolerances, the per-kernel profile
+#                                    (both 1-D convolution shapes).
 #                                    Only 8 files come back from $OUT, so every result goes into
 #                                    $OUT/results.tgz (packed again after each part, so a part cut
 #                                    off by the call's limit loses only itself) and the summary
@@ -154,7 +155,7 @@ run() {
         part bench_gpu 300 "$cli" bench --backends gpu --presets compact --samples 1,5 --steps 10 --warmup 1 --iters 3 \
             --json "$W/bench_gpu.json" --markdown "$W/BENCHMARKS_gpu.md"
         part gpu_kernels 600 "$dev/gpu_kernels"
-        part gpu_profile 300 env PRESET=compact ROWS=5 STEPS=10 "$dev/gpu_profile" --ignored --nocapture
+        part gpu_profile 300 env PRESET=compact ROWS=5 STEPS=10 CONV1D=narrow,wide "$dev/gpu_profile" --ignored --nocapture
     elif [ "$adapters_rc" != 0 ] || [ -z "$auto" ] || [[ $auto == none* ]]; then
         # No real GPU (or no answer): nothing below would measure one. Keep what the loader
         # says, and stop.
@@ -172,7 +173,8 @@ run() {
             --iters 200 --json "$W/bench_gpu_paper_k5.json" --markdown "$W/BENCHMARKS_gpu_paper_k5.md"
         part gpu_kernels 40 "$dev/gpu_kernels"
         part gpu_end_to_end 40 "$dev/gpu_end_to_end" --nocapture
-        part gpu_profile 30 env PRESET=paper ROWS=5 STEPS=10 "$dev/gpu_profile" --ignored --nocapture
+        # Per kernel, for the card's own 1-D convolution shape (wide) and lavapipe's (narrow).
+        part gpu_profile 30 env PRESET=paper ROWS=5 STEPS=10 CONV1D=wide,narrow "$dev/gpu_profile" --ignored --nocapture
         part bench_gpu 90 "$cli" bench --backends gpu --presets compact,paper --samples 1,5,20,100 --steps 10,100 \
             --warmup 2 --iters 10 --json "$W/bench_gpu.json" --markdown "$W/BENCHMARKS_gpu.md"
         part bench_cpu 30 "$cli" bench --backends cpu --presets paper --samples 5 --steps 10,100 --warmup 2 --iters 10 \

@@ -2,16 +2,25 @@
 // bias -> GroupNorm + Mish -> FiLM bias -> residual add, and an optional second input
 // concatenated after the first along channels (the U-Net skip). CPU twin: src/ops/conv1d.rs.
 //
-// Grid (ceil(cout / cpg), rows): one workgroup of 64 threads per (channel block, row). With
-// GroupNorm the block is exactly one group (cpg = cout / groups), so the group statistics are a
-// workgroup reduction. Each thread computes outputs t, t + 64, .. of the block over the whole K
-// (cin * k, split into the two concatenated inputs); when a block has fewer than 64 outputs the
-// host sets `lanes` > 1 and K is split over input channels into lanes reduced in workgroup memory.
-// Pre-norm values go to the output buffer; after a storage barrier the mean and then the variance
-// of the deviations (two-pass, like the CPU) are each one workgroup reduction in which every
-// thread sums the 64 partial sums in the same order (one barrier each, not a log-depth tree:
-// barriers are what software rasterisers pay for); a last pass applies normalisation, Mish, FiLM
-// and the residual in place. 3 barriers per workgroup in all.
+// The host prepends `const WG: u32` (threads per workgroup) and `const TREE: bool`, the shape it
+// chose for the adapter (`Conv1dShape` in src/gpu/pipelines.rs): 64 threads with serial sums for
+// software rasterisers, up to 1024 with tree sums for real GPUs.
+//
+// Grid (ceil(cout / cpg), rows): one workgroup per (channel block, row). With GroupNorm the block
+// is exactly one group (cpg = cout / groups), so the group statistics are a workgroup reduction;
+// without it a block holds 64 outputs (cpg = 64 / t_out), whatever WG is. Each output is summed by
+// `lanes` threads, K (cin * k, split into the two concatenated inputs) split over input channels:
+// the host sets lanes to the largest power of two with n_out * lanes <= WG (lanes <= cin), and
+// lane 0 adds the lanes' partial sums in order. With lanes = 1 each thread computes outputs
+// t, t + WG, .. of the block over the whole K. Pre-norm values go to the output buffer; after a
+// storage barrier the mean and then the variance of the deviations (two-pass, like the CPU) are
+// each one workgroup reduction (`wg_sum`); a last pass applies normalisation, Mish, FiLM and the
+// residual in place.
+//
+// The reductions: with TREE a log-depth tree over WG partials (log2(WG) + 1 barriers each), where
+// a workgroup's time is its longest serial chain (a real GPU); without, every thread sums the WG
+// partials in the same order after one barrier (barriers are what software rasterisers pay for:
+// 3 barriers per workgroup in all).
 //
 // params: W [cout, cin * k] (plan layout), bias [cout], gamma [cout], beta [cout], and this
 // block's FiLM timestep columns [n_train, cout] (a column slice of the plan's table_t).
@@ -48,10 +57,9 @@ struct Conv1dU {
 @group(0) @binding(5) var<storage, read> prm: array<f32>;
 @group(0) @binding(6) var<storage, read_write> y_out: array<f32>;
 
-const WG: u32 = 64u;
-
-var<workgroup> part: array<f32, WG>;
-var<workgroup> part2: array<f32, WG>;
+// Two slots of WG partial sums: slot 0 for the lanes' sums and the mean, slot 1 for the variance
+// (consecutive reductions alternate, so that none writes what the previous one may still read).
+var<workgroup> red: array<f32, 2u * WG>;
 
 // Output `o` of the block (channel c0 + o / t_out), partial sum over input channels
 // lane, lane + lanes, .. of each input, weights and bias excluded.
@@ -80,18 +88,29 @@ fn conv_partial(r: u32, c: u32, to: u32, lane: u32, lanes: u32) -> f32 {
     return acc;
 }
 
-// Sum over the workgroup of each thread's `v`; every thread returns the same value.
-fn sum_part(t: u32, v: f32) -> f32 {
-    part2[t] = v;
+// Sum over the workgroup of each thread's `v`, through slot `slot` of `red`; every thread returns
+// the same value.
+fn wg_sum(t: u32, v: f32, slot: u32) -> f32 {
+    let o = slot * WG;
+    red[o + t] = v;
     workgroupBarrier();
+    if (TREE) {
+        for (var half = WG / 2u; half > 0u; half >>= 1u) {
+            if (t < half) {
+                red[o + t] += red[o + t + half];
+            }
+            workgroupBarrier();
+        }
+        return red[o];
+    }
     var s = 0.0;
     for (var l = 0u; l < WG; l++) {
-        s += part2[l];
+        s += red[o + l];
     }
     return s;
 }
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t: u32) {
     let r = wg.y;
     let c0 = wg.x * u.cpg;
@@ -107,7 +126,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t
             y_out[base + o] = conv_partial(r, c, o % u.t_out, 0u, 1u) + prm[u.bias_off + c];
         }
     } else {
-        // n_out * lanes <= 64: one output per group of `lanes` threads.
+        // n_out * lanes <= WG: one output per group of `lanes` threads.
         let lane = t % lanes;
         let o = t / lanes;
         let c = c0 + o / u.t_out;
@@ -115,12 +134,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t
         if (o < n_out) {
             acc = conv_partial(r, c, o % u.t_out, lane, lanes);
         }
-        part[t] = acc;
+        red[t] = acc;
         workgroupBarrier();
         if (lane == 0u && o < n_out) {
             var s = 0.0;
             for (var l = 0u; l < lanes; l++) {
-                s += part[t + l];
+                s += red[t + l];
             }
             y_out[base + o] = s + prm[u.bias_off + c];
         }
@@ -135,19 +154,13 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t
         for (var i = t; i < n_out; i += WG) {
             s += y_out[base + i];
         }
-        part[t] = s;
-        workgroupBarrier();
-        var total = 0.0;
-        for (var l = 0u; l < WG; l++) {
-            total += part[l];
-        }
-        mean = total / f32(n_out);
+        mean = wg_sum(t, s, 0u) / f32(n_out);
         var q = 0.0;
         for (var i = t; i < n_out; i += WG) {
             let d = y_out[base + i] - mean;
             q += d * d;
         }
-        let variance = sum_part(t, q) / f32(n_out);
+        let variance = wg_sum(t, q, 1u) / f32(n_out);
         inv = 1.0 / sqrt(variance + u.eps);
     }
 

@@ -13,7 +13,10 @@ mod common;
 use std::time::Instant;
 
 use common::Golden;
-use topodiffuser::gpu::{self, check_limits, AdapterPolicy, GpuBackend, GpuContext};
+use topodiffuser::backend::{Backend, RawPrediction, Request};
+use topodiffuser::cpu::CpuBackend;
+use topodiffuser::gpu::{self, check_limits, AdapterPolicy, Conv1dShape, GpuBackend, GpuContext};
+use topodiffuser::model::sampler::Schedule;
 use topodiffuser::weights::WeightSource;
 use topodiffuser::{model, BackendChoice, Error, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
 
@@ -148,6 +151,39 @@ fn compact_random_weights_agree_with_cpu_for_k_1_5_64_and_supplied_noise() {
     // More rows than allocated is a typed argument error.
     let err = g.predict(&bev, &PredictOptions { samples: 65, steps: 2, noise: Noise::Seeded(0) }).unwrap_err();
     assert!(matches!(err, Error::Arg { .. }), "{err}");
+}
+
+/// A real GPU's 1-D convolution shape (wide workgroups, K split over lanes, tree sums), which
+/// lavapipe would not be given, run here end to end: compact, K = 5, 10 steps, against the CPU
+/// and against the narrow shape this adapter gets.
+#[test]
+fn compact_with_the_wide_conv1d_shape_agrees_with_cpu_and_the_narrow_shape() {
+    let Some(ctx) = gpu::test_context() else { return };
+    let cfg = ModelConfig::compact();
+    let plan = model::build(&cfg, &WeightSource::init(3)).unwrap();
+    let bev = topodiffuser::rng::init_normals(3, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+    let coefs = Schedule::new(&cfg.schedule).coefs(10).unwrap();
+    let req = Request { samples: 5, coefs: &coefs, noise: &Noise::Seeded(17) };
+    let run = |backend: &mut dyn Backend| {
+        let mut out = RawPrediction::default();
+        backend.predict(&plan, &bev, &req, &mut out).unwrap();
+        out.trajectories
+    };
+    let wide = Conv1dShape::widest(&ctx.gpu.limits);
+    let got = run(&mut GpuBackend::with_conv1d_shape(ctx.clone(), &plan, 5, wide).unwrap());
+    let narrow = run(&mut GpuBackend::with_conv1d_shape(ctx.clone(), &plan, 5, Conv1dShape::Narrow).unwrap());
+    let cpu = run(&mut CpuBackend::new(&plan, 5));
+    let diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs() as f64).fold(0f64, f64::max);
+    let (d_cpu, d_narrow) = (diff(&got, &cpu), diff(&got, &narrow));
+    assert!(d_cpu <= CPU_TRAJ_M, "{wide:?}: gpu vs cpu trajectories differ by {d_cpu:.2e} m");
+    assert!(d_narrow <= CPU_TRAJ_M, "{wide:?} vs Narrow: trajectories differ by {d_narrow:.2e} m");
+    assert_eq!(got.len(), 5 * cfg.waypoints * 2);
+    // A shape the kernel cannot take (not a power of two, or past the device's limits) is a typed error.
+    for bad in [Conv1dShape::Wide(96), Conv1dShape::Wide(ctx.gpu.limits.max_compute_invocations_per_workgroup * 2)] {
+        let err = GpuBackend::with_conv1d_shape(ctx.clone(), &plan, 5, bad).err().expect("an error");
+        assert!(matches!(err, Error::Gpu(_)) && err.to_string().contains("conv1d workgroups"), "{bad:?}: {err}");
+    }
+    println!("compact K=5 N=10, {wide:?}: max |Δtraj| {d_cpu:.1e} m to the CPU, {d_narrow:.1e} m to Narrow");
 }
 
 #[test]

@@ -13,7 +13,7 @@
 
 use std::sync::Arc;
 
-use topodiffuser::gpu::{test_context, GpuBackend, GpuContext, Stages};
+use topodiffuser::gpu::{test_context, Conv1dShape, GpuBackend, GpuContext, Stages};
 use topodiffuser::model::sampler::{Schedule, StepCoefs};
 use topodiffuser::ops::conv1d::{Seq, SeqLayout};
 use topodiffuser::ops::skinny_gemm::{Kernel, Packed};
@@ -291,7 +291,7 @@ struct C1 {
     res: bool,
 }
 
-fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32) -> f32 {
+fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32, shape: Conv1dShape) -> f32 {
     let n_train = 10;
     let pad = c.k / 2;
     let t_out = (c.t_in + 2 * pad - c.k) / c.stride + 1;
@@ -341,10 +341,16 @@ fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32) -> f32
     let cv = init_normals(9, &format!("cond{tag}"), width);
     let plan = m.plan(vec![], vec![Op::Conv1d(op.clone())], vec![], Some((table, cond, width)), 8);
     let p = |id: usize| plan.params[id].data.as_slice();
-    let film =
-        c.film.then(|| conv1d::Film { t_row: &p(table)[timestep as usize * width..][..width], cond: &cv, width, samples_per_scene: rows, first_row: 0 });
+    let film = c.film.then(|| conv1d::Film {
+        t_row: &p(table)[timestep as usize * width..][..width],
+        cond: &cv,
+        width,
+        samples_per_scene: rows,
+        first_row: 0,
+    });
     let first = |data| Seq { data, layout: SeqLayout::ChannelsFirst };
-    let inputs = conv1d::Conv1dInputs { a: first(&av), b: (c.cin_b > 0).then_some(first(&bv)), residual: c.res.then_some(first(&rv)), film };
+    let inputs =
+        conv1d::Conv1dInputs { a: first(&av), b: (c.cin_b > 0).then_some(first(&bv)), residual: c.res.then_some(first(&rv)), film };
     let packed = conv1d::pack(&op, p(wt));
     let gn = op.gn_mish.as_ref().map(|g| (p(g.gamma), p(g.beta)));
     let params = conv1d::Conv1dParams { packed: Packed::F32(&packed), bias: p(bias), gn, kernel: Kernel::best() };
@@ -352,7 +358,7 @@ fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32) -> f32
     let mut scratch = vec![0f32; conv1d::scratch_len(&op, rows)];
     conv1d::conv1d(&op, rows, &inputs, &params, &mut want, SeqLayout::ChannelsFirst, &mut scratch);
 
-    let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap();
+    let mut gpu = GpuBackend::with_conv1d_shape(ctx.clone(), &plan, rows, shape).unwrap();
     let coefs =
         [StepCoefs { t: timestep, noise_step: 1, sqrt_ab: 1.0, sqrt_one_minus_ab: 0.0, c_x0: 1.0, c_xt: 0.0, sigma: 0.0, clip: 1.0 }];
     let stages = Stages { encoder: false, init: false, finish: false };
@@ -363,10 +369,16 @@ fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32) -> f32
         &want,
         tol,
         &format!(
-            "conv1d {}+{}->{} t{} k{} s{} gn {:?} film {} res {} rows {rows}",
+            "conv1d {}+{}->{} t{} k{} s{} gn {:?} film {} res {} rows {rows} {shape:?}",
             c.cin_a, c.cin_b, c.cout, c.t_in, c.k, c.stride, c.groups, c.film, c.res
         ),
     )
+}
+
+/// Both workgroup shapes (`Conv1dShape`): the narrow one this adapter runs and the widest wide
+/// one it allows (a real GPU's), whose K splits and tree sums lavapipe runs too.
+fn conv1d_shapes(ctx: &GpuContext) -> [Conv1dShape; 2] {
+    [Conv1dShape::Narrow, Conv1dShape::widest(&ctx.gpu.limits)]
 }
 
 #[test]
@@ -387,13 +399,15 @@ fn conv1d_with_groupnorm_mish_film_residual_matches_cpu_for_k_1_5_64() {
         C1 { cin_a: 3, cin_b: 2, cout: 11, t_in: 5, k: 4, stride: 1, groups: None, film: true, res: true },
         C1 { cin_a: 13, cin_b: 0, cout: 600, t_in: 3, k: 3, stride: 1, groups: Some(2), film: true, res: true },
     ];
-    let mut worst = 0f32;
-    for (i, c) in cases.iter().enumerate() {
-        for rows in [1, 5, 64] {
-            worst = worst.max(conv1d_case(&ctx, c, rows, (3 + i as u32) % 10));
+    for shape in conv1d_shapes(&ctx) {
+        let mut worst = 0f32;
+        for (i, c) in cases.iter().enumerate() {
+            for rows in [1, 5, 64] {
+                worst = worst.max(conv1d_case(&ctx, c, rows, (3 + i as u32) % 10, shape));
+            }
         }
+        println!("conv1d {shape:?} worst relative error {worst:.2e} (tolerance {CONV_TOL:.0e} / GN {GN_TOL:.0e})");
     }
-    println!("conv1d worst relative error {worst:.2e} (tolerance {CONV_TOL:.0e} / GN {GN_TOL:.0e})");
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -2,12 +2,16 @@
 //! Not part of the suite (paper-sized work); run it by hand:
 //!
 //! `PRESET=paper ROWS=5 cargo test --release --test gpu_profile -- --ignored --nocapture`
+//!
+//! `CONV1D=narrow,wide` profiles the GPU backend once per 1-D convolution shape (`Conv1dShape`;
+//! `wide` is the widest the device allows); by default, the adapter's own shape only.
 
 use std::collections::BTreeMap;
 
 use topodiffuser::backend::{Backend, RawPrediction, Request};
 use topodiffuser::cpu::CpuBackend;
-use topodiffuser::gpu::{test_context, GpuBackend};
+use topodiffuser::gpu::executor::OpTime;
+use topodiffuser::gpu::{test_context, Conv1dShape, GpuBackend};
 use topodiffuser::model::sampler::Schedule;
 use topodiffuser::weights::WeightSource;
 use topodiffuser::{model, ModelConfig, Noise};
@@ -24,37 +28,59 @@ fn per_kernel_gpu_times() {
     let bev = topodiffuser::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
     let coefs = Schedule::new(&cfg.schedule).coefs(steps).unwrap();
     let req = Request { samples: rows, coefs: &coefs, noise: &Noise::Seeded(2) };
-    let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap();
+    let widest = Conv1dShape::widest(&ctx.gpu.limits);
+    let shapes: Vec<Option<Conv1dShape>> = match std::env::var("CONV1D") {
+        Err(_) => vec![None],
+        Ok(list) => list
+            .split(',')
+            .map(|s| match s {
+                "narrow" => Some(Conv1dShape::Narrow),
+                "wide" => Some(widest),
+                other => panic!("CONV1D: expected narrow or wide, got `{other}`"),
+            })
+            .collect(),
+    };
     let mut cpu = CpuBackend::new(&plan, rows);
-    // Warm-up, then one timed prediction on each backend.
-    let (mut g, mut c) = (RawPrediction::default(), RawPrediction::default());
-    gpu.predict(&plan, &bev, &req, &mut g).unwrap();
+    let mut c = RawPrediction::default();
     cpu.predict(&plan, &bev, &req, &mut c).unwrap();
-    gpu.predict(&plan, &bev, &req, &mut g).unwrap();
     cpu.predict(&plan, &bev, &req, &mut c).unwrap();
     let enc_gflop = 2.0 * topodiffuser::plan::Plan::macs(&plan.encoder, rows) as f64 / 1e9;
     let step_gflop = 2.0 * topodiffuser::plan::Plan::macs(&plan.step, rows) as f64 / 1e9;
-    println!("{preset} K={rows} N={steps} on {}: {} dispatches", gpu.name(), g.dispatches.unwrap());
     println!(
-        "  gpu: wall {:.3} s, host part {:.4} s; timestamps encoder {:.3} s ({:.2} GFLOP/s), denoise {:.3} s ({:.2} GFLOP/s)",
-        g.times.total_s,
-        g.times.host_s.unwrap_or(f64::NAN),
-        g.times.encoder_s,
-        enc_gflop / g.times.encoder_s,
-        g.times.denoise_s,
-        steps as f64 * step_gflop / g.times.denoise_s
-    );
-    println!(
-        "  cpu: wall {:.3} s; encoder {:.3} s ({:.2} GFLOP/s), denoise {:.3} s ({:.2} GFLOP/s)",
+        "{preset} K={rows} N={steps}, cpu: wall {:.3} s; encoder {:.3} s ({:.2} GFLOP/s), denoise {:.3} s ({:.2} GFLOP/s)",
         c.times.total_s,
         c.times.encoder_s,
         enc_gflop / c.times.encoder_s,
         c.times.denoise_s,
         steps as f64 * step_gflop / c.times.denoise_s
     );
-    let times = gpu.profile(&plan, &bev, &req).unwrap();
+    for shape in shapes {
+        let mut gpu = match shape {
+            Some(shape) => GpuBackend::with_conv1d_shape(ctx.clone(), &plan, rows, shape).unwrap(),
+            None => GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap(),
+        };
+        // Warm-up, then one timed prediction.
+        let mut g = RawPrediction::default();
+        gpu.predict(&plan, &bev, &req, &mut g).unwrap();
+        gpu.predict(&plan, &bev, &req, &mut g).unwrap();
+        println!("{preset} K={rows} N={steps} on {}, conv1d {:?}: {} dispatches", gpu.name(), gpu.conv1d_shape(), g.dispatches.unwrap());
+        println!(
+            "  gpu: wall {:.3} s, host part {:.4} s; timestamps encoder {:.3} s ({:.2} GFLOP/s), denoise {:.3} s ({:.2} GFLOP/s)",
+            g.times.total_s,
+            g.times.host_s.unwrap_or(f64::NAN),
+            g.times.encoder_s,
+            enc_gflop / g.times.encoder_s,
+            g.times.denoise_s,
+            steps as f64 * step_gflop / g.times.denoise_s
+        );
+        per_kernel(&gpu.profile(&plan, &bev, &req).unwrap());
+    }
+}
+
+/// Sums the profile's ops per (stage, kernel) and prints them (each op with `ALL` set).
+fn per_kernel(times: &[OpTime]) {
     let mut per_kernel: BTreeMap<(&str, String), (u64, f64, usize)> = BTreeMap::new();
-    for t in &times {
+    for t in times {
         let e = per_kernel.entry((t.stage, t.kernel.clone())).or_default();
         e.0 += t.macs;
         e.1 += t.seconds;

@@ -575,13 +575,14 @@ fn adapters() -> Result<()> {
     }
     for (i, a) in found.iter().enumerate() {
         sayln!(
-            "{:>3}. {}{}\n     driver: {}; timestamp queries {}; largest storage binding {} MiB",
+            "{:>3}. {}{}\n     driver: {}; timestamp queries {}; largest storage binding {} MiB; 1-D convolutions {}",
             i + 1,
             a.describe(),
             if a.real_gpu() { "" } else { " (software)" },
             format!("{} {}", a.info.driver, a.info.driver_info).trim(),
             if a.timestamps { "yes" } else { "no" },
-            a.max_storage_binding >> 20
+            a.max_storage_binding >> 20,
+            a.conv1d
         );
     }
     let filter = device::adapter_filter_from_env();

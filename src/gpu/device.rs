@@ -122,6 +122,8 @@ pub struct AdapterReport {
     pub timestamps: bool,
     /// Its largest storage buffer binding, in bytes (what bounds K for a preset).
     pub max_storage_binding: u64,
+    /// The workgroup shape the GPU backend gives its 1-D convolutions there.
+    pub conv1d: super::pipelines::Conv1dShape,
 }
 
 impl AdapterReport {
@@ -132,6 +134,7 @@ impl AdapterReport {
             info: a.get_info(),
             timestamps: a.features().contains(wgpu::Features::TIMESTAMP_QUERY),
             max_storage_binding: limits.max_storage_buffer_binding_size.min(limits.max_buffer_size),
+            conv1d: super::pipelines::Conv1dShape::for_adapter(a.get_info().device_type, &limits),
         }
     }
 

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use super::device::{AdapterPolicy, Gpu};
 use super::launch::{check_setups, setup_op, Grid, OpSetup, Res};
-use super::pipelines::{binding, Kernel, Pipelines, SLOT, STEP_BYTES};
+use super::pipelines::{binding, Conv1dShape, Kernel, Pipelines, SLOT, STEP_BYTES};
 use crate::backend::{refill, Backend, GpuTimes, RawPrediction, Request, StageTimes};
 use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
@@ -138,6 +138,7 @@ pub struct GpuBackend {
     step_bytes: Vec<u8>,
     /// Where the staging buffer's map callback reports, kept from one prediction to the next.
     mapped: MapSignal,
+    conv1d: Conv1dShape,
 }
 
 impl GpuBackend {
@@ -148,7 +149,26 @@ impl GpuBackend {
     }
 
     /// Sets the plan up on an open device: checks limits, allocates, uploads, compiles, binds.
+    /// The 1-D convolutions take the adapter's shape ([`Conv1dShape::for_adapter`]).
     pub fn with_context(ctx: Arc<GpuContext>, plan: &Plan, max_rows: usize) -> Result<Self> {
+        let shape = Conv1dShape::for_adapter(ctx.gpu.info.device_type, &ctx.gpu.limits);
+        Self::with_conv1d_shape(ctx, plan, max_rows, shape)
+    }
+
+    /// [`GpuBackend::with_context`] with the 1-D convolutions in workgroups of `shape`, whatever
+    /// the adapter (the tests hold both shapes to the CPU on lavapipe; the profile compares them).
+    pub fn with_conv1d_shape(ctx: Arc<GpuContext>, plan: &Plan, max_rows: usize, shape: Conv1dShape) -> Result<Self> {
+        let (n, l) = (shape.threads(), &ctx.gpu.limits);
+        if !n.is_power_of_two()
+            || !(64..=1024).contains(&n)
+            || n > l.max_compute_invocations_per_workgroup.min(l.max_compute_workgroup_size_x)
+        {
+            return Err(Error::Gpu(format!(
+                "conv1d workgroups of {n} threads: expected a power of two from 64 to 1024 within the device's limits \
+                 (max_compute_invocations_per_workgroup {}, max_compute_workgroup_size_x {})",
+                l.max_compute_invocations_per_workgroup, l.max_compute_workgroup_size_x
+            )));
+        }
         if max_rows == 0 {
             return Err(Error::arg("samples", "K must be at least 1"));
         }
@@ -157,7 +177,7 @@ impl GpuBackend {
         let n_train = plan.num_train_timesteps;
         let t = plan.waypoints;
         let all_ops: Vec<&Op> = plan.encoder.iter().chain(&plan.step).chain(&plan.finish).collect();
-        let mut setups = all_ops.iter().map(|op| setup_op(plan, op, n_train)).collect::<Result<Vec<_>>>()?;
+        let mut setups = all_ops.iter().map(|op| setup_op(plan, op, n_train, shape)).collect::<Result<Vec<_>>>()?;
         check_setups(plan, &setups, max_rows, &gpu.limits)?;
         // The x_T init: a launch of its own, no plan op.
         setups.push(OpSetup {
@@ -322,12 +342,18 @@ impl GpuBackend {
             n_buffers: plan.buffers.len(),
             step_bytes: vec![0u8; n_train.max(1) * SLOT as usize],
             mapped: MapSignal::default(),
+            conv1d: shape,
             ctx,
         })
     }
 
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
+    }
+
+    /// The workgroup shape of this executor's 1-D convolutions.
+    pub fn conv1d_shape(&self) -> Conv1dShape {
+        self.conv1d
     }
 
     /// Dispatches one prediction records: encoder ops, init, `steps` x step ops, finish ops.

@@ -2,7 +2,7 @@
 //! parameters, bindings and workgroup grid ([`setup_op`]), and the check of a plan against a
 //! device's limits before anything is allocated ([`check_limits`]).
 
-use super::pipelines::{Kernel, Tile, SLOT};
+use super::pipelines::{Conv1dShape, Kernel, Tile, SLOT};
 use crate::error::{Error, Result};
 use crate::plan::{Act, BufId, Op, Plan};
 
@@ -47,8 +47,8 @@ pub(super) struct OpSetup {
     pub(super) name: String,
 }
 
-/// Threads per workgroup of shaders/conv1d.wgsl.
-pub(super) const CONV1D_WG: usize = 64;
+/// Outputs per workgroup of shaders/conv1d.wgsl without GroupNorm (with it: one group).
+const CONV1D_BLOCK: usize = 64;
 
 pub(super) fn act_code(a: Act) -> u32 {
     match a {
@@ -88,8 +88,9 @@ pub(super) fn push_tap_table(params: &mut Vec<f32>, classes: &[Vec<(usize, usize
     u32_of(off, what)
 }
 
-/// Builds the launch description of `op`: uniform words, re-laid-out params, bindings, grid.
-pub(super) fn setup_op(plan: &Plan, op: &Op, n_train: usize) -> Result<OpSetup> {
+/// Builds the launch description of `op`: uniform words, re-laid-out params, bindings, grid;
+/// its 1-D convolutions in workgroups of shape `conv1d`.
+pub(super) fn setup_op(plan: &Plan, op: &Op, n_train: usize, conv1d: Conv1dShape) -> Result<OpSetup> {
     let p = |id: usize| plan.params[id].data.as_slice();
     let name = |id: BufId| plan.buffers[id].name.clone();
     Ok(match op {
@@ -240,12 +241,13 @@ pub(super) fn setup_op(plan: &Plan, op: &Op, n_train: usize) -> Result<OpSetup> 
                     }
                     c.cout / g.groups
                 }
-                None => (CONV1D_WG / c.t_out.max(1)).clamp(1, c.cout),
+                None => (CONV1D_BLOCK / c.t_out.max(1)).clamp(1, c.cout),
             };
             // Split K over input channels only when the block has fewer outputs than threads.
             let n_out = cpg * c.t_out;
+            let threads = conv1d.threads() as usize;
             let mut lanes = 1usize;
-            while lanes * 2 * n_out <= CONV1D_WG && lanes * 2 <= cin {
+            while lanes * 2 * n_out <= threads && lanes * 2 <= cin {
                 lanes *= 2;
             }
             let mut params = p(c.weight).to_vec();
@@ -297,7 +299,7 @@ pub(super) fn setup_op(plan: &Plan, op: &Op, n_train: usize) -> Result<OpSetup> 
                 eps.to_bits(),
             ];
             OpSetup {
-                kernel: Kernel::Conv1d,
+                kernel: Kernel::Conv1d(conv1d),
                 uniform,
                 params,
                 ins: [Some(Res::Buf(c.input)), c.input_b.map(Res::Buf), c.residual.map(Res::Buf), film.map(|(_, f)| Res::Buf(f.cond))],
@@ -371,8 +373,15 @@ pub(super) fn buffer_sizes(plan: &Plan, max_rows: usize, n_train: usize) -> Vec<
 /// and binding counts, and every launch within `max_compute_workgroups_per_dimension`.
 pub fn check_limits(plan: &Plan, max_rows: usize, limits: &wgpu::Limits) -> Result<()> {
     let n_train = plan.num_train_timesteps;
-    let setups =
-        plan.encoder.iter().chain(&plan.step).chain(&plan.finish).map(|op| setup_op(plan, op, n_train)).collect::<Result<Vec<_>>>()?;
+    // Either 1-D convolution shape launches the same grid with the same buffers.
+    let shape = Conv1dShape::Narrow;
+    let setups = plan
+        .encoder
+        .iter()
+        .chain(&plan.step)
+        .chain(&plan.finish)
+        .map(|op| setup_op(plan, op, n_train, shape))
+        .collect::<Result<Vec<_>>>()?;
     check_setups(plan, &setups, max_rows, limits)
 }
 

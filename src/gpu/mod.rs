@@ -16,6 +16,7 @@ pub mod pipelines;
 pub use device::{AdapterPolicy, Gpu, ADAPTER_ENV};
 pub use executor::{GpuBackend, GpuContext, Stages};
 pub use launch::check_limits;
+pub use pipelines::Conv1dShape;
 
 use crate::plan::Plan;
 

@@ -76,13 +76,66 @@ impl Tile {
     }
 }
 
+/// How shaders/conv1d.wgsl shapes its workgroups, chosen per adapter ([`Conv1dShape::for_adapter`]).
+/// Both compute the same block of outputs per workgroup, so the grid is the same; they differ in
+/// how many threads share an output's sum and in how the group statistics are reduced.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Conv1dShape {
+    /// 64 threads; a block's 64 outputs are one per thread, each a serial sum over its whole
+    /// K (up to 768 products in the U-Net), and each statistic is a serial sum of the 64 partials
+    /// in every thread after one barrier. For software rasterisers (lavapipe), which run a
+    /// workgroup's threads as loops and pay for each barrier with a pass over all of them.
+    Narrow,
+    /// This many threads (a power of two, 64 to 1024): an output's K split over as many lanes as
+    /// fit (16 for a 64-output block at 1024 threads: 48 products each instead of 768), and tree
+    /// reductions (log2 threads + 1 barriers each). For real GPUs, where each of the denoiser's
+    /// small dispatches takes as long as its longest serial chain.
+    Wide(u32),
+}
+
+impl Conv1dShape {
+    /// Threads per workgroup.
+    pub fn threads(self) -> u32 {
+        match self {
+            Conv1dShape::Narrow => 64,
+            Conv1dShape::Wide(n) => n,
+        }
+    }
+
+    /// Narrow on software adapters (and any whose type is not a GPU's), [`Conv1dShape::widest`]
+    /// on a real GPU.
+    pub fn for_adapter(device_type: wgpu::DeviceType, limits: &wgpu::Limits) -> Conv1dShape {
+        if super::device::is_real_gpu(device_type) {
+            Conv1dShape::widest(limits)
+        } else {
+            Conv1dShape::Narrow
+        }
+    }
+
+    /// Wide, with the largest power of two up to 1024 threads that a device with `limits`
+    /// allows (the executor requires at least 256, see `check_setups`).
+    pub fn widest(limits: &wgpu::Limits) -> Conv1dShape {
+        let max = limits.max_compute_invocations_per_workgroup.min(limits.max_compute_workgroup_size_x).clamp(128, 1024);
+        Conv1dShape::Wide(1 << max.ilog2())
+    }
+}
+
+impl std::fmt::Display for Conv1dShape {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Conv1dShape::Narrow => write!(f, "narrow (64 threads, serial sums)"),
+            Conv1dShape::Wide(n) => write!(f, "wide ({n} threads, tree sums)"),
+        }
+    }
+}
+
 /// One compute kernel (a pipeline): a source and an entry point.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Kernel {
     Conv2d(Tile),
     ConvTranspose2d(Tile),
     Linear,
-    Conv1d,
+    Conv1d(Conv1dShape),
     ConvTranspose1d,
     DdpmInit,
     DdpmStep,
@@ -97,7 +150,9 @@ impl Kernel {
         let mut v: Vec<Kernel> = Tile::ALL.iter().flat_map(|&t| [Kernel::Conv2d(t), Kernel::ConvTranspose2d(t)]).collect();
         v.extend([
             Kernel::Linear,
-            Kernel::Conv1d,
+            Kernel::Conv1d(Conv1dShape::Narrow),
+            Kernel::Conv1d(Conv1dShape::Wide(256)),
+            Kernel::Conv1d(Conv1dShape::Wide(1024)),
             Kernel::ConvTranspose1d,
             Kernel::DdpmInit,
             Kernel::DdpmStep,
@@ -115,7 +170,8 @@ impl Kernel {
                 format!("{base}_{m}x{n}x{k}")
             }
             Kernel::Linear => "linear".into(),
-            Kernel::Conv1d => "conv1d".into(),
+            Kernel::Conv1d(Conv1dShape::Narrow) => "conv1d".into(),
+            Kernel::Conv1d(Conv1dShape::Wide(n)) => format!("conv1d_wide{n}"),
             Kernel::ConvTranspose1d => "conv_transpose1d".into(),
             Kernel::DdpmInit => "ddpm_init".into(),
             Kernel::DdpmStep => "ddpm_step".into(),
@@ -143,7 +199,11 @@ impl Kernel {
                 s += CONV2D_GEMM;
             }
             Kernel::Linear => s += LINEAR,
-            Kernel::Conv1d => s += CONV1D,
+            Kernel::Conv1d(shape) => {
+                let tree = matches!(shape, Conv1dShape::Wide(_));
+                s += &format!("\nconst WG: u32 = {}u;\nconst TREE: bool = {tree};\n\n", shape.threads());
+                s += CONV1D;
+            }
             Kernel::ConvTranspose1d => s += CONV_TRANSPOSE1D,
             Kernel::DdpmInit | Kernel::DdpmStep => {
                 s += RNG;
@@ -263,5 +323,34 @@ impl Pipelines {
                 cache: None,
             })
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn conv1d_shape_is_narrow_on_software_adapters_and_the_widest_allowed_on_gpus() {
+        let limits =
+            |n: u32| wgpu::Limits { max_compute_invocations_per_workgroup: n, max_compute_workgroup_size_x: n, ..Default::default() };
+        assert_eq!(Conv1dShape::for_adapter(wgpu::DeviceType::Cpu, &limits(1024)), Conv1dShape::Narrow);
+        assert_eq!(Conv1dShape::for_adapter(wgpu::DeviceType::Other, &limits(1024)), Conv1dShape::Narrow);
+        assert_eq!(Conv1dShape::for_adapter(wgpu::DeviceType::DiscreteGpu, &limits(1024)), Conv1dShape::Wide(1024));
+        assert_eq!(Conv1dShape::for_adapter(wgpu::DeviceType::IntegratedGpu, &limits(256)), Conv1dShape::Wide(256));
+        // A power of two within both limits, and never above 1024.
+        assert_eq!(Conv1dShape::widest(&limits(768)), Conv1dShape::Wide(512));
+        assert_eq!(Conv1dShape::widest(&limits(2048)), Conv1dShape::Wide(1024));
+        let l = wgpu::Limits { max_compute_invocations_per_workgroup: 1024, max_compute_workgroup_size_x: 256, ..Default::default() };
+        assert_eq!(Conv1dShape::widest(&l), Conv1dShape::Wide(256));
+    }
+
+    #[test]
+    fn conv1d_sources_carry_their_shape() {
+        let narrow = Kernel::Conv1d(Conv1dShape::Narrow).source();
+        assert!(narrow.contains("const WG: u32 = 64u;") && narrow.contains("const TREE: bool = false;"));
+        let wide = Kernel::Conv1d(Conv1dShape::Wide(512)).source();
+        assert!(wide.contains("const WG: u32 = 512u;") && wide.contains("const TREE: bool = true;"));
+        assert_ne!(Kernel::Conv1d(Conv1dShape::Narrow).label(), Kernel::Conv1d(Conv1dShape::Wide(512)).label());
     }
 }
