@@ -2,8 +2,13 @@
 // y = conv_transpose(x, W) + b, x [R, cin, t_in], W [cin, cout, k], y [R, cout, t_out].
 // CPU twin: src/ops/conv_transpose.rs.
 //
-// One thread per output element (64 per workgroup), gather form over the valid taps only
-// (to + pad - j divisible by the stride). W is re-laid-out to [k, cin, cout] at upload so that
+// The host prepends `const WG: u32` and `const LANES: u32` (the adapter's `Conv1dShape`, as for
+// conv1d.wgsl): a workgroup computes OUTS = WG / LANES = 64 consecutive output elements, each
+// summed by LANES threads over interleaved input channels (lane, lane + LANES, ..), whose
+// partial sums lane 0 adds in order. Narrow: 64 threads, one per output, no barrier; wide (real
+// GPUs): up to 16 lanes, so a thread's serial chain is cin * 2 / 16 products instead of cin * 2.
+// Gather form over the valid taps only (to + pad - j divisible by the stride). W is re-laid-out
+// to [k, cin, cout] at upload; the 64 outputs are a lane's 64 consecutive threads, so that
 // neighbouring threads (neighbouring output channels) read neighbouring weights. ~0.3 % of the
 // denoiser's FLOPs; not worth a tiled kernel.
 
@@ -23,30 +28,54 @@ struct ConvT1dU {
 @group(0) @binding(5) var<storage, read> prm: array<f32>;
 @group(0) @binding(6) var<storage, read_write> y_out: array<f32>;
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let idx = gid.x;
+const OUTS: u32 = WG / LANES;
+
+var<workgroup> red: array<f32, WG>;
+
+@compute @workgroup_size(WG)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t: u32) {
+    let lane = t / OUTS;
+    let o = t % OUTS;
+    let idx = wg.x * OUTS + o;
     let per_row = u.cout * u.t_out;
-    if (idx >= st.rows * per_row) {
-        return;
-    }
+    let in_range = idx < st.rows * per_row;
     let r = idx / per_row;
     let rem = idx - r * per_row;
     let co = rem / u.t_out;
     let to = rem - co * u.t_out;
-    var acc = prm[u.bias_off + co];
-    for (var j = 0u; j < u.k; j++) {
-        let num = i32(to + u.pad) - i32(j);
-        if (num < 0 || num % i32(u.stride) != 0) {
-            continue;
-        }
-        let ti = u32(num) / u.stride;
-        if (ti >= u.t_in) {
-            continue;
-        }
-        for (var ci = 0u; ci < u.cin; ci++) {
-            acc += prm[(j * u.cin + ci) * u.cout + co] * x_in[(r * u.cin + ci) * u.t_in + ti];
+    // One lane starts from the bias (the sum in the CPU's order when it is the only one).
+    var acc = 0.0;
+    if (LANES == 1u && in_range) {
+        acc = prm[u.bias_off + co];
+    }
+    if (in_range) {
+        for (var j = 0u; j < u.k; j++) {
+            let num = i32(to + u.pad) - i32(j);
+            if (num < 0 || num % i32(u.stride) != 0) {
+                continue;
+            }
+            let ti = u32(num) / u.stride;
+            if (ti >= u.t_in) {
+                continue;
+            }
+            for (var ci = lane; ci < u.cin; ci += LANES) {
+                acc += prm[(j * u.cin + ci) * u.cout + co] * x_in[(r * u.cin + ci) * u.t_in + ti];
+            }
         }
     }
-    y_out[idx] = acc;
+    if (LANES == 1u) {
+        if (in_range) {
+            y_out[idx] = acc;
+        }
+        return;
+    }
+    red[t] = acc;
+    workgroupBarrier();
+    if (lane == 0u && in_range) {
+        var s = 0.0;
+        for (var l = 0u; l < LANES; l++) {
+            s += red[l * OUTS + o];
+        }
+        y_out[idx] = s + prm[u.bias_off + co];
+    }
 }

@@ -410,8 +410,12 @@ fn conv1d_with_groupnorm_mish_film_residual_matches_cpu_for_k_1_5_64() {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn conv_t1d_case(ctx: &Arc<GpuContext>, cin: usize, cout: usize, t_in: usize, k: usize, s: usize, pad: usize, rows: usize) -> f32 {
+fn conv_t1d_case(
+    ctx: &Arc<GpuContext>,
+    (cin, cout, t_in, k, s, pad): (usize, usize, usize, usize, usize, usize),
+    rows: usize,
+    shape: Conv1dShape,
+) -> f32 {
     let t_out = (t_in - 1) * s + k - 2 * pad;
     let mut m = Mini::default();
     let x = m.buf(cin * t_in, Extent::PerRow);
@@ -429,25 +433,25 @@ fn conv_t1d_case(ctx: &Arc<GpuContext>, cin: usize, cout: usize, t_in: usize, k:
     let packed = conv1d::pack_transposed(&op, p(wt));
     let params = conv1d::TransposedParams { packed: Packed::F32(&packed), bias: p(b), kernel: Kernel::best() };
     conv1d::conv_transpose1d(&op, rows, input, &params, &mut want, SeqLayout::ChannelsFirst, &mut scratch);
-    let mut gpu = GpuBackend::with_context(ctx.clone(), &plan, rows).unwrap();
+    let mut gpu = GpuBackend::with_conv1d_shape(ctx.clone(), &plan, rows, shape).unwrap();
     let coefs = [StepCoefs { t: 0, noise_step: 1, sqrt_ab: 1.0, sqrt_one_minus_ab: 0.0, c_x0: 1.0, c_xt: 0.0, sigma: 0.0, clip: 1.0 }];
     let stages = Stages { encoder: false, init: false, finish: false };
     let got = gpu.run_stages(&plan, &[(x, &xv)], stages, rows, &coefs, &Noise::Seeded(0), &[y]).unwrap();
-    assert_close(&got[0], &want, CONV_TOL, &format!("conv_transpose1d {cin}->{cout} t{t_in}->{t_out} k{k} s{s} rows {rows}"))
+    assert_close(&got[0], &want, CONV_TOL, &format!("conv_transpose1d {cin}->{cout} t{t_in}->{t_out} k{k} s{s} rows {rows} {shape:?}"))
 }
 
 #[test]
 fn conv_transpose1d_matches_cpu_for_k_1_5_64() {
     let Some(ctx) = ctx() else { return };
-    let mut worst = 0f32;
-    for rows in [1, 5, 64] {
-        for &(cin, cout, t_in, k, s, pad) in
-            &[(128, 128, 2, 4, 2, 1), (64, 64, 4, 4, 2, 1), (5, 3, 4, 4, 2, 1), (7, 9, 5, 3, 2, 1), (3, 4, 3, 5, 3, 2)]
-        {
-            worst = worst.max(conv_t1d_case(&ctx, cin, cout, t_in, k, s, pad, rows));
+    for shape in conv1d_shapes(&ctx) {
+        let mut worst = 0f32;
+        for rows in [1, 5, 64] {
+            for case in [(128, 128, 2, 4, 2, 1), (64, 64, 4, 4, 2, 1), (5, 3, 4, 4, 2, 1), (7, 9, 5, 3, 2, 1), (3, 4, 3, 5, 3, 2)] {
+                worst = worst.max(conv_t1d_case(&ctx, case, rows, shape));
+            }
         }
+        println!("conv_transpose1d {shape:?} worst relative error {worst:.2e} (tolerance {CONV_TOL:.0e})");
     }
-    println!("conv_transpose1d worst relative error {worst:.2e} (tolerance {CONV_TOL:.0e})");
 }
 
 /// A plan with the sample buffer, ε̂, the DDPM step and decoding.

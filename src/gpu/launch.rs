@@ -330,11 +330,12 @@ pub(super) fn setup_op(plan: &Plan, op: &Op, n_train: usize, conv1d: Conv1dShape
                 u32_of(c.k * c.cin * c.cout, "conv_transpose1d weight size")?,
             ];
             OpSetup {
-                kernel: Kernel::ConvTranspose1d,
+                kernel: Kernel::ConvTranspose1d(conv1d),
                 uniform,
                 params,
                 ins: [Some(Res::Buf(c.input)), None, None, None],
                 outs: [Some(Res::Buf(c.output)), None],
+                // 64 outputs per workgroup in either shape.
                 grid: Grid::Elements((c.cout * c.t_out) as u32),
                 name: name(c.output),
             }

@@ -76,15 +76,17 @@ impl Tile {
     }
 }
 
-/// How shaders/conv1d.wgsl shapes its workgroups, chosen per adapter ([`Conv1dShape::for_adapter`]).
-/// Both compute the same block of outputs per workgroup, so the grid is the same; they differ in
-/// how many threads share an output's sum and in how the group statistics are reduced.
+/// How the U-Net's 1-D convolution kernels (shaders/conv1d.wgsl and conv_transpose1d.wgsl) shape
+/// their workgroups, chosen per adapter ([`Conv1dShape::for_adapter`]). Both shapes compute the
+/// same block of outputs per workgroup, so the grid is the same; they differ in how many threads
+/// share an output's sum and in how the group statistics are reduced.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Conv1dShape {
     /// 64 threads; a block's 64 outputs are one per thread, each a serial sum over its whole
     /// K (up to 768 products in the U-Net), and each statistic is a serial sum of the 64 partials
-    /// in every thread after one barrier. For software rasterisers (lavapipe), which run a
-    /// workgroup's threads as loops and pay for each barrier with a pass over all of them.
+    /// in every thread after one barrier (the transposed kernel has none). For software
+    /// rasterisers (lavapipe), which run a workgroup's threads as loops and pay for each barrier
+    /// with a pass over all of them.
     Narrow,
     /// This many threads (a power of two, 64 to 1024): an output's K split over as many lanes as
     /// fit (16 for a 64-output block at 1024 threads: 48 products each instead of 768), and tree
@@ -136,7 +138,7 @@ pub enum Kernel {
     ConvTranspose2d(Tile),
     Linear,
     Conv1d(Conv1dShape),
-    ConvTranspose1d,
+    ConvTranspose1d(Conv1dShape),
     DdpmInit,
     DdpmStep,
     Decode,
@@ -153,7 +155,9 @@ impl Kernel {
             Kernel::Conv1d(Conv1dShape::Narrow),
             Kernel::Conv1d(Conv1dShape::Wide(256)),
             Kernel::Conv1d(Conv1dShape::Wide(1024)),
-            Kernel::ConvTranspose1d,
+            Kernel::ConvTranspose1d(Conv1dShape::Narrow),
+            Kernel::ConvTranspose1d(Conv1dShape::Wide(256)),
+            Kernel::ConvTranspose1d(Conv1dShape::Wide(1024)),
             Kernel::DdpmInit,
             Kernel::DdpmStep,
             Kernel::Decode,
@@ -172,7 +176,8 @@ impl Kernel {
             Kernel::Linear => "linear".into(),
             Kernel::Conv1d(Conv1dShape::Narrow) => "conv1d".into(),
             Kernel::Conv1d(Conv1dShape::Wide(n)) => format!("conv1d_wide{n}"),
-            Kernel::ConvTranspose1d => "conv_transpose1d".into(),
+            Kernel::ConvTranspose1d(Conv1dShape::Narrow) => "conv_transpose1d".into(),
+            Kernel::ConvTranspose1d(Conv1dShape::Wide(n)) => format!("conv_transpose1d_wide{n}"),
             Kernel::DdpmInit => "ddpm_init".into(),
             Kernel::DdpmStep => "ddpm_step".into(),
             Kernel::Decode => "decode".into(),
@@ -204,7 +209,12 @@ impl Kernel {
                 s += &format!("\nconst WG: u32 = {}u;\nconst TREE: bool = {tree};\n\n", shape.threads());
                 s += CONV1D;
             }
-            Kernel::ConvTranspose1d => s += CONV_TRANSPOSE1D,
+            Kernel::ConvTranspose1d(shape) => {
+                // 64 outputs per workgroup in either shape (the launch grid is the same).
+                let (wg, lanes) = (shape.threads(), shape.threads() / 64);
+                s += &format!("\nconst WG: u32 = {wg}u;\nconst LANES: u32 = {lanes}u;\n\n");
+                s += CONV_TRANSPOSE1D;
+            }
             Kernel::DdpmInit | Kernel::DdpmStep => {
                 s += RNG;
                 s += DDPM;
@@ -352,5 +362,8 @@ mod tests {
         let wide = Kernel::Conv1d(Conv1dShape::Wide(512)).source();
         assert!(wide.contains("const WG: u32 = 512u;") && wide.contains("const TREE: bool = true;"));
         assert_ne!(Kernel::Conv1d(Conv1dShape::Narrow).label(), Kernel::Conv1d(Conv1dShape::Wide(512)).label());
+        let t = Kernel::ConvTranspose1d(Conv1dShape::Wide(1024)).source();
+        assert!(t.contains("const WG: u32 = 1024u;") && t.contains("const LANES: u32 = 16u;"));
+        assert!(Kernel::ConvTranspose1d(Conv1dShape::Narrow).source().contains("const LANES: u32 = 1u;"));
     }
 }
