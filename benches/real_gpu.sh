@@ -173,8 +173,8 @@ run() {
             --iters 200 --json "$W/bench_gpu_paper_k5.json" --markdown "$W/BENCHMARKS_gpu_paper_k5.md"
         part gpu_kernels 40 "$dev/gpu_kernels"
         part gpu_end_to_end 40 "$dev/gpu_end_to_end" --nocapture
-        # Per kernel, for the card's own 1-D convolution shape (wide) and lavapipe's (narrow).
-        part gpu_profile 30 env PRESET=paper ROWS=5 STEPS=10 CONV1D=wide,narrow "$dev/gpu_profile" --ignored --nocapture
+        # Per kernel, for the card's own 1-D convolution shape (wide), at 256 threads, and lavapipe's (narrow).
+        part gpu_profile 30 env PRESET=paper ROWS=5 STEPS=10 CONV1D=wide,wide256,narrow "$dev/gpu_profile" --ignored --nocapture
         part bench_gpu 90 "$cli" bench --backends gpu --presets compact,paper --samples 1,5,20,100 --steps 10,100 \
             --warmup 2 --iters 10 --json "$W/bench_gpu.json" --markdown "$W/BENCHMARKS_gpu.md"
         part bench_cpu 30 "$cli" bench --backends cpu --presets paper --samples 5 --steps 10,100 --warmup 2 --iters 10 \

@@ -17,10 +17,11 @@
 // each one workgroup reduction (`wg_sum`); a last pass applies normalisation, Mish, FiLM and the
 // residual in place.
 //
-// The reductions: with TREE a log-depth tree over WG partials (log2(WG) + 1 barriers each), where
-// a workgroup's time is its longest serial chain (a real GPU); without, every thread sums the WG
+// The reductions: with TREE a log-depth tree over the partials that can be nonzero
+// (min(n_out, WG) rounded up to a power of two: log2 of that + 1 barriers each), where a
+// workgroup's time is its longest serial chain (a real GPU); without, every thread sums the WG
 // partials in the same order after one barrier (barriers are what software rasterisers pay for:
-// 3 barriers per workgroup in all).
+// 3 barriers per workgroup in all, 4 with lanes > 1).
 //
 // params: W [cout, cin * k] (plan layout), bias [cout], gamma [cout], beta [cout], and this
 // block's FiLM timestep columns [n_train, cout] (a column slice of the plan's table_t).
@@ -57,8 +58,8 @@ struct Conv1dU {
 @group(0) @binding(5) var<storage, read> prm: array<f32>;
 @group(0) @binding(6) var<storage, read_write> y_out: array<f32>;
 
-// Two slots of WG partial sums: slot 0 for the lanes' sums and the mean, slot 1 for the variance
-// (consecutive reductions alternate, so that none writes what the previous one may still read).
+// Two slots of WG partial sums, used in turn so that no reduction writes what the one before it
+// may still read: slot 1 for the lanes' sums, slot 0 for the mean, slot 1 for the variance.
 var<workgroup> red: array<f32, 2u * WG>;
 
 // Output `o` of the block (channel c0 + o / t_out), partial sum over input channels
@@ -89,13 +90,15 @@ fn conv_partial(r: u32, c: u32, to: u32, lane: u32, lanes: u32) -> f32 {
 }
 
 // Sum over the workgroup of each thread's `v`, through slot `slot` of `red`; every thread returns
-// the same value.
-fn wg_sum(t: u32, v: f32, slot: u32) -> f32 {
+// the same value. Only the first `n` partials can be nonzero (the others are 0): the tree starts
+// at the power of two that covers them.
+fn wg_sum(t: u32, v: f32, slot: u32, n: u32) -> f32 {
     let o = slot * WG;
     red[o + t] = v;
     workgroupBarrier();
     if (TREE) {
-        for (var half = WG / 2u; half > 0u; half >>= 1u) {
+        let span = min(WG, 1u << (32u - countLeadingZeros(max(n, 1u) - 1u)));
+        for (var half = span / 2u; half > 0u; half >>= 1u) {
             if (t < half) {
                 red[o + t] += red[o + t + half];
             }
@@ -134,12 +137,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t
         if (o < n_out) {
             acc = conv_partial(r, c, o % u.t_out, lane, lanes);
         }
-        red[t] = acc;
+        red[WG + t] = acc;
         workgroupBarrier();
         if (lane == 0u && o < n_out) {
             var s = 0.0;
             for (var l = 0u; l < lanes; l++) {
-                s += red[t + l];
+                s += red[WG + t + l];
             }
             y_out[base + o] = s + prm[u.bias_off + c];
         }
@@ -154,13 +157,13 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t
         for (var i = t; i < n_out; i += WG) {
             s += y_out[base + i];
         }
-        mean = wg_sum(t, s, 0u) / f32(n_out);
+        mean = wg_sum(t, s, 0u, n_out) / f32(n_out);
         var q = 0.0;
         for (var i = t; i < n_out; i += WG) {
             let d = y_out[base + i] - mean;
             q += d * d;
         }
-        let variance = wg_sum(t, q, 1u) / f32(n_out);
+        let variance = wg_sum(t, q, 1u, n_out) / f32(n_out);
         inv = 1.0 / sqrt(variance + u.eps);
     }
 

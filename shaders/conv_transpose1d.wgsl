@@ -8,9 +8,9 @@
 // partial sums lane 0 adds in order. Narrow: 64 threads, one per output, no barrier; wide (real
 // GPUs): up to 16 lanes, so a thread's serial chain is cin * 2 / 16 products instead of cin * 2.
 // Gather form over the valid taps only (to + pad - j divisible by the stride). W is re-laid-out
-// to [k, cin, cout] at upload; the 64 outputs are a lane's 64 consecutive threads, so that
-// neighbouring threads (neighbouring output channels) read neighbouring weights. ~0.3 % of the
-// denoiser's FLOPs; not worth a tiled kernel.
+// to [k, cin, cout] at upload, and a lane's 64 outputs are 64 consecutive threads: the outputs
+// of one channel (neighbouring `to`) read the same weight or another tap's, the next channel's
+// the neighbouring weights. ~0.3 % of the denoiser's FLOPs; not worth a tiled kernel.
 
 struct ConvT1dU {
     cin: u32,
@@ -49,12 +49,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t
         acc = prm[u.bias_off + co];
     }
     if (in_range) {
-        for (var j = 0u; j < u.k; j++) {
-            let num = i32(to + u.pad) - i32(j);
-            if (num < 0 || num % i32(u.stride) != 0) {
-                continue;
-            }
-            let ti = u32(num) / u.stride;
+        // Only the taps with to + pad - j divisible by the stride, in ascending order: about
+        // k / stride iterations a thread, where a loop over all k with the others skipped would
+        // make a GPU's threads step through all k (neighbouring outputs skip different taps).
+        for (var j = (to + u.pad) % u.stride; j < u.k && j <= to + u.pad; j += u.stride) {
+            let ti = (to + u.pad - j) / u.stride;
             if (ti >= u.t_in) {
                 continue;
             }

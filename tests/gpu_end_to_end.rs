@@ -178,7 +178,8 @@ fn compact_with_the_wide_conv1d_shape_agrees_with_cpu_and_the_narrow_shape() {
     assert!(d_cpu <= CPU_TRAJ_M, "{wide:?}: gpu vs cpu trajectories differ by {d_cpu:.2e} m");
     assert!(d_narrow <= CPU_TRAJ_M, "{wide:?} vs Narrow: trajectories differ by {d_narrow:.2e} m");
     assert_eq!(got.len(), 5 * cfg.waypoints * 2);
-    // A shape the kernel cannot take (not a power of two, or past the device's limits) is a typed error.
+    // A shape the kernel cannot take (not a power of two, or more threads than it or this device
+    // allows) is a typed error.
     for bad in [Conv1dShape::Wide(96), Conv1dShape::Wide(ctx.gpu.limits.max_compute_invocations_per_workgroup * 2)] {
         let err = GpuBackend::with_conv1d_shape(ctx.clone(), &plan, 5, bad).err().expect("an error");
         assert!(matches!(err, Error::Gpu(_)) && err.to_string().contains("conv1d workgroups"), "{bad:?}: {err}");

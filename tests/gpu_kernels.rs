@@ -375,10 +375,13 @@ fn conv1d_case(ctx: &Arc<GpuContext>, c: &C1, rows: usize, timestep: u32, shape:
     )
 }
 
-/// Both workgroup shapes (`Conv1dShape`): the narrow one this adapter runs and the widest wide
-/// one it allows (a real GPU's), whose K splits and tree sums lavapipe runs too.
-fn conv1d_shapes(ctx: &GpuContext) -> [Conv1dShape; 2] {
-    [Conv1dShape::Narrow, Conv1dShape::widest(&ctx.gpu.limits)]
+/// Both workgroup shapes (`Conv1dShape`): the narrow one lavapipe gets, and wide ones at 256
+/// threads (where the 600-channel case has more outputs than threads) and at the most this
+/// adapter allows (a real GPU's), whose K splits and tree sums lavapipe runs too.
+fn conv1d_shapes(ctx: &GpuContext) -> Vec<Conv1dShape> {
+    let mut shapes = vec![Conv1dShape::Narrow, Conv1dShape::Wide(256), Conv1dShape::widest(&ctx.gpu.limits)];
+    shapes.dedup();
+    shapes
 }
 
 #[test]

@@ -4,7 +4,8 @@
 //! `PRESET=paper ROWS=5 cargo test --release --test gpu_profile -- --ignored --nocapture`
 //!
 //! `CONV1D=narrow,wide` profiles the GPU backend once per 1-D convolution shape (`Conv1dShape`;
-//! `wide` is the widest the device allows); by default, the adapter's own shape only.
+//! `wide` is the widest the device allows, `wide256` 256 threads); by default, the adapter's own
+//! shape only.
 
 use std::collections::BTreeMap;
 
@@ -33,10 +34,11 @@ fn per_kernel_gpu_times() {
         Err(_) => vec![None],
         Ok(list) => list
             .split(',')
-            .map(|s| match s {
-                "narrow" => Some(Conv1dShape::Narrow),
-                "wide" => Some(widest),
-                other => panic!("CONV1D: expected narrow or wide, got `{other}`"),
+            .map(|s| match (s, s.strip_prefix("wide").map(str::parse::<u32>)) {
+                ("narrow", _) => Some(Conv1dShape::Narrow),
+                ("wide", _) => Some(widest),
+                (_, Some(Ok(threads))) => Some(Conv1dShape::Wide(threads)),
+                _ => panic!("CONV1D: expected narrow, wide or wideN (N threads), got `{s}`"),
             })
             .collect(),
     };

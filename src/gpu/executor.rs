@@ -158,17 +158,6 @@ impl GpuBackend {
     /// [`GpuBackend::with_context`] with the 1-D convolutions in workgroups of `shape`, whatever
     /// the adapter (the tests hold both shapes to the CPU on lavapipe; the profile compares them).
     pub fn with_conv1d_shape(ctx: Arc<GpuContext>, plan: &Plan, max_rows: usize, shape: Conv1dShape) -> Result<Self> {
-        let (n, l) = (shape.threads(), &ctx.gpu.limits);
-        if !n.is_power_of_two()
-            || !(64..=1024).contains(&n)
-            || n > l.max_compute_invocations_per_workgroup.min(l.max_compute_workgroup_size_x)
-        {
-            return Err(Error::Gpu(format!(
-                "conv1d workgroups of {n} threads: expected a power of two from 64 to 1024 within the device's limits \
-                 (max_compute_invocations_per_workgroup {}, max_compute_workgroup_size_x {})",
-                l.max_compute_invocations_per_workgroup, l.max_compute_workgroup_size_x
-            )));
-        }
         if max_rows == 0 {
             return Err(Error::arg("samples", "K must be at least 1"));
         }
@@ -179,6 +168,17 @@ impl GpuBackend {
         let all_ops: Vec<&Op> = plan.encoder.iter().chain(&plan.step).chain(&plan.finish).collect();
         let mut setups = all_ops.iter().map(|op| setup_op(plan, op, n_train, shape)).collect::<Result<Vec<_>>>()?;
         check_setups(plan, &setups, max_rows, &gpu.limits)?;
+        let (n, l) = (shape.threads(), &gpu.limits);
+        if !n.is_power_of_two()
+            || !(64..=1024).contains(&n)
+            || n > l.max_compute_invocations_per_workgroup.min(l.max_compute_workgroup_size_x)
+        {
+            return Err(Error::Gpu(format!(
+                "conv1d workgroups of {n} threads: expected a power of two from 64 to 1024 within the device's limits \
+                 (max_compute_invocations_per_workgroup {}, max_compute_workgroup_size_x {})",
+                l.max_compute_invocations_per_workgroup, l.max_compute_workgroup_size_x
+            )));
+        }
         // The x_T init: a launch of its own, no plan op.
         setups.push(OpSetup {
             kernel: Kernel::DdpmInit,

@@ -90,7 +90,7 @@ pub enum Conv1dShape {
     Narrow,
     /// This many threads (a power of two, 64 to 1024): an output's K split over as many lanes as
     /// fit (16 for a 64-output block at 1024 threads: 48 products each instead of 768), and tree
-    /// reductions (log2 threads + 1 barriers each). For real GPUs, where each of the denoiser's
+    /// reductions over the partials that can be nonzero. For real GPUs, where each of the denoiser's
     /// small dispatches takes as long as its longest serial chain.
     Wide(u32),
 }
@@ -115,9 +115,9 @@ impl Conv1dShape {
     }
 
     /// Wide, with the largest power of two up to 1024 threads that a device with `limits`
-    /// allows (the executor requires at least 256, see `check_setups`).
+    /// allows (the executor refuses a device that allows fewer than 256, see `check_setups`).
     pub fn widest(limits: &wgpu::Limits) -> Conv1dShape {
-        let max = limits.max_compute_invocations_per_workgroup.min(limits.max_compute_workgroup_size_x).clamp(128, 1024);
+        let max = limits.max_compute_invocations_per_workgroup.min(limits.max_compute_workgroup_size_x).clamp(64, 1024);
         Conv1dShape::Wide(1 << max.ilog2())
     }
 }
