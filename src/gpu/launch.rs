@@ -12,16 +12,20 @@ pub(super) enum Grid {
     Fixed([u32; 3]),
     /// `(x, rows, 1)`: one workgroup per (block, row).
     PerRow(u32),
-    /// `ceil(rows * n / 64)` workgroups of 64 threads, one thread per element.
+    /// `ceil(rows * n / ELEMENTS_PER_GROUP)` workgroups, one element per thread (per
+    /// `LANES` threads in conv_transpose1d's wide shape).
     Elements(u32),
 }
+
+/// Elements per workgroup of a [`Grid::Elements`] launch.
+pub(super) const ELEMENTS_PER_GROUP: u32 = 64;
 
 impl Grid {
     pub(super) fn dims(self, rows: usize) -> [u32; 3] {
         match self {
             Grid::Fixed(d) => d,
             Grid::PerRow(x) => [x, rows as u32, 1],
-            Grid::Elements(n) => [(rows as u32 * n).div_ceil(64).max(1), 1, 1],
+            Grid::Elements(n) => [(rows as u32 * n).div_ceil(ELEMENTS_PER_GROUP).max(1), 1, 1],
         }
     }
 }
@@ -335,7 +339,7 @@ pub(super) fn setup_op(plan: &Plan, op: &Op, n_train: usize, conv1d: Conv1dShape
                 params,
                 ins: [Some(Res::Buf(c.input)), None, None, None],
                 outs: [Some(Res::Buf(c.output)), None],
-                // 64 outputs per workgroup in either shape.
+                // ELEMENTS_PER_GROUP outputs per workgroup in either shape.
                 grid: Grid::Elements((c.cout * c.t_out) as u32),
                 name: name(c.output),
             }

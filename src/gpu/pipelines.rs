@@ -210,8 +210,8 @@ impl Kernel {
                 s += CONV1D;
             }
             Kernel::ConvTranspose1d(shape) => {
-                // 64 outputs per workgroup in either shape (the launch grid is the same).
-                let (wg, lanes) = (shape.threads(), shape.threads() / 64);
+                // The launch grid's outputs per workgroup in either shape.
+                let (wg, lanes) = (shape.threads(), shape.threads() / super::launch::ELEMENTS_PER_GROUP);
                 s += &format!("\nconst WG: u32 = {wg}u;\nconst LANES: u32 = {lanes}u;\n\n");
                 s += CONV_TRANSPOSE1D;
             }
