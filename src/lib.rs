@@ -16,7 +16,6 @@ pub mod bench;
 pub mod bev;
 pub mod config;
 pub mod cpu;
-pub mod cpu_arena;
 pub mod dataset;
 pub mod error;
 pub mod eval;

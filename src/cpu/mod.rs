@@ -24,6 +24,8 @@
 //! their GEMM columns in place ([`conv1d`]); the sample, ε̂ and the encoder's maps keep the plan's
 //! layout, which the DDPM update, the caller and the GPU backend share.
 
+pub mod arena;
+
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::OnceLock;
@@ -31,7 +33,6 @@ use std::thread::Thread;
 use std::time::{Duration, Instant};
 
 use crate::backend::{refill, Backend, RawPrediction, Request, StageTimes};
-use crate::cpu_arena::{self, Placement};
 use crate::error::{Error, Result};
 use crate::model::sampler::StepCoefs;
 use crate::noise::Noise;
@@ -40,6 +41,7 @@ use crate::ops::conv2d::{self, ConvAlgorithm};
 use crate::ops::skinny_gemm::{Kernel, Packed, PackedBuf, Precision};
 use crate::ops::{conv_transpose, linear, trajectory};
 use crate::plan::{Conv1d, ConvTranspose1d, Extent, Op, Plan};
+use arena::Placement;
 
 /// What an op needs besides buffers: which rows it runs on and the step's data.
 #[derive(Clone, Copy)]
@@ -55,7 +57,7 @@ struct Ctx<'a> {
 
 /// One thread's view of the buffers: per buffer, its rows of this part (mutable), a read-only
 /// buffer shared by all parts, nothing while an op holds it as its output, or a place in the
-/// encoder's arena ([`crate::cpu_arena`]).
+/// encoder's arena ([`arena`]).
 enum Slot<'a> {
     Mut(&'a mut [f32]),
     Shared(&'a [f32]),
@@ -273,7 +275,7 @@ impl CpuOptions {
 pub struct CpuBackend {
     /// Per buffer its memory, empty for the feature maps placed in `arena`.
     bufs: Vec<Vec<f32>>,
-    /// The encoder's intermediate feature maps, placed by lifetime ([`crate::cpu_arena`]).
+    /// The encoder's intermediate feature maps, placed by lifetime ([`arena`]).
     arena: Vec<f32>,
     placement: Placement,
     /// One scratch arena per denoising part (the first also serves the encoder).
@@ -742,7 +744,7 @@ impl CpuBackend {
             // The row split hands each part only its rows of the per-row buffers.
             assert_eq!(plan.buffers[op.output()].extent, Extent::PerRow, "step op {} writes a fixed buffer", op.kind());
         }
-        let placement = cpu_arena::place_encoder(plan);
+        let placement = arena::place_encoder(plan);
         let layouts = step_layouts(plan);
         let mut row_lens: Vec<usize> = plan.buffers.iter().map(|b| b.len).collect();
         for (id, c, t) in plan.step.iter().filter_map(conv_output) {
