@@ -11,7 +11,8 @@
 //! makes both threads read in full) two threads instead run the loop as a team (`team.rs`): the
 //! U-Net's 128- and 256-channel convolutions split their output channels, the members meeting at
 //! a barrier around them (spinning, then asleep), and the rest runs by rows. The team runs on two
-//! workers of its own, started at load and idle between predictions.
+//! workers of its own, started at load and idle between predictions; when a member keeps
+//! losing its core, the team hands the prediction's remaining steps to the row split.
 //! [`CpuOptions::denoise_split`] pins either way.
 //!
 //! Allocation: everything a prediction uses is allocated at load or, for its slot vectors
@@ -46,7 +47,7 @@ use crate::ops::skinny_gemm::{Kernel, Packed, PackedBuf, Precision};
 use crate::ops::{conv_transpose, linear, trajectory};
 use crate::plan::{Conv1d, ConvTranspose1d, Extent, Op, Plan};
 use arena::Placement;
-use team::Share;
+use team::{Handover, Share};
 
 /// What an op needs besides buffers: which rows it runs on and the step's data.
 #[derive(Clone, Copy)]
@@ -195,7 +196,8 @@ pub struct CpuOptions {
     /// default: a quarter of the multiply-adds, the sum changed by rounding) or the direct kernel
     /// (closer to the exact sum; a slower encoder, docs/PERFORMANCE.md).
     pub encoder_convs: ConvAlgorithm,
-    /// How two cores share the denoising loop: as a team up to [`team_max_rows`] rows and by
+    /// How two cores share the denoising loop: as a team up to [`team_max_rows`] rows (handing
+    /// the rest of a prediction to the row split when a member keeps losing its core) and by
     /// rows above (the default), or always one way. Every way computes the same numbers, to the
     /// bit (`tests/cpu_denoise_split.rs`); only the time differs.
     pub denoise_split: DenoiseSplit,
@@ -204,11 +206,13 @@ pub struct CpuOptions {
 /// How the CPU executor's two cores share the denoising loop ([`CpuOptions::denoise_split`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum DenoiseSplit {
-    /// A team up to [`team_max_rows`] rows, by rows above.
+    /// A team up to [`team_max_rows`] rows, by rows above. A team hands the rest of the
+    /// prediction to the row split after three steps in a row in which a member slept at a
+    /// meeting, waiting for the other (which had lost its core to another process).
     #[default]
     Auto,
-    /// Always a team: the heavy convolutions split by output channels, the members meeting at
-    /// a barrier around them (`cpu/team.rs`).
+    /// Always a team, every step: the heavy convolutions split by output channels, the members
+    /// meeting at a barrier around them (`cpu/team.rs`).
     Team,
     /// Always by rows: each core runs every step on its share of the rows, without meeting.
     Rows,
@@ -262,6 +266,10 @@ pub struct CpuBackend {
     packed_2d: Vec<Option<conv2d::Packed>>,
     /// How a denoising team shares each op of the step (`team::shares_of`).
     team_shares: Vec<Share>,
+    /// When a denoising team hands the rest of a prediction to the row split.
+    handover: Handover,
+    /// The steps the last prediction ran as a team (the tests check that a handover happened).
+    team_steps: usize,
     options: CpuOptions,
     layouts: Vec<SeqLayout>,
     /// Per buffer, floats per denoiser row (per-row buffers; in their CPU layout) or in all (fixed).
@@ -428,9 +436,10 @@ fn keep_first_eps(op: &Op, bufs: &Bufs, first: &mut [f32]) {
     }
 }
 
-/// All N denoising steps of one part; ε̂ of the first step is copied to `first_eps`.
-fn denoise_part(sh: &Shared, bufs: &mut Bufs, scratch: &mut [f32], first_eps: &mut [f32], ctx: Ctx, coefs: &[StepCoefs]) {
-    for (j, coefs) in coefs.iter().enumerate() {
+/// The denoising steps `from..` of one part; ε̂ of the first step (`coefs[0]`) is copied to
+/// `first_eps`.
+fn denoise_part(sh: &Shared, bufs: &mut Bufs, scratch: &mut [f32], first_eps: &mut [f32], ctx: Ctx, coefs: &[StepCoefs], from: usize) {
+    for (j, coefs) in coefs.iter().enumerate().skip(from) {
         let ctx = Ctx { step: Some(coefs), ..ctx };
         for op in &sh.plan.step {
             if j == 0 {
@@ -452,16 +461,16 @@ struct LoopBufs<'x> {
     spare: &'x mut SpareSlots,
 }
 
-/// All N denoising steps (`coefs`) of `ctx.rows` rows split by rows: with two threads and two
-/// rows, each runs every step on its part of them (the first part gets the extra row), with no
-/// synchronisation inside the loop.
-fn denoise_by_rows(sh: &Shared, threads: usize, work: LoopBufs, ctx: Ctx, coefs: &[StepCoefs]) {
+/// The denoising steps `from..` of `coefs` on `ctx.rows` rows split by rows: with two threads and
+/// two rows, each runs every step on its part of them (the first part gets the extra row), with
+/// no synchronisation inside the loop.
+fn denoise_by_rows(sh: &Shared, threads: usize, work: &mut LoopBufs, ctx: Ctx, coefs: &[StepCoefs], from: usize) {
     let LoopBufs { bufs, row_lens, scratch, first_eps, spare } = work;
     let (plan, rows) = (sh.plan, ctx.rows);
     let n_bufs = plan.buffers.len();
     let rows_a = if threads >= 2 && rows >= 2 { rows.div_ceil(2) } else { rows };
     let (mut part_a, mut part_b) = (spare.take(n_bufs), spare.take(n_bufs));
-    for ((desc, b), &len) in plan.buffers.iter().zip(bufs.iter_mut()).zip(row_lens) {
+    for ((desc, b), &len) in plan.buffers.iter().zip(bufs.iter_mut()).zip(row_lens.iter()) {
         match desc.extent {
             Extent::PerRow => {
                 let (a, rest) = b.split_at_mut(rows_a * len);
@@ -481,11 +490,11 @@ fn denoise_by_rows(sh: &Shared, threads: usize, work: LoopBufs, ctx: Ctx, coefs:
     let ctx_a = Ctx { rows: rows_a, ..ctx };
     let ctx_b = Ctx { rows: rows - rows_a, row0: rows_a, ..ctx };
     if rows_a == rows {
-        denoise_part(sh, &mut part_a, scratch_a, eps_a, ctx_a, coefs);
+        denoise_part(sh, &mut part_a, scratch_a, eps_a, ctx_a, coefs, from);
     } else {
         rayon::join(
-            || denoise_part(sh, &mut part_a, scratch_a, eps_a, ctx_a, coefs),
-            || denoise_part(sh, &mut part_b, scratch_b, eps_b, ctx_b, coefs),
+            || denoise_part(sh, &mut part_a, scratch_a, eps_a, ctx_a, coefs, from),
+            || denoise_part(sh, &mut part_b, scratch_b, eps_b, ctx_b, coefs, from),
         );
     }
     spare.give(part_a.into_slots());
@@ -558,6 +567,11 @@ impl CpuBackend {
             packed,
             packed_2d,
             team_shares,
+            handover: match options.denoise_split {
+                DenoiseSplit::Team => Handover::Never,
+                DenoiseSplit::Auto | DenoiseSplit::Rows => Handover::WhenSlept,
+            },
+            team_steps: 0,
             options,
             layouts,
             row_lens,
@@ -626,16 +640,21 @@ impl Backend for CpuBackend {
         trajectory::init_sample(req.noise, rows, t, &mut self.bufs[plan.sample]);
         let per = 2 * t;
         if !req.coefs.is_empty() {
-            let work = LoopBufs {
+            let mut work = LoopBufs {
                 bufs: &mut self.bufs,
                 row_lens: &self.row_lens,
                 scratch: &mut self.scratch,
                 first_eps: &mut self.first_eps[..rows * per],
                 spare,
             };
-            match self.team.as_ref().filter(|_| rows <= self.options.team_rows(self.max_rows)) {
-                Some(pool) => team::denoise(pool, &sh, &self.team_shares, work, ctx, req.coefs),
-                None => denoise_by_rows(&sh, self.threads, work, ctx, req.coefs),
+            let as_team = self.team.as_ref().filter(|_| rows <= self.options.team_rows(self.max_rows));
+            let done = match as_team {
+                Some(pool) => team::denoise(pool, &sh, &self.team_shares, self.handover, &mut work, ctx, req.coefs),
+                None => 0,
+            };
+            self.team_steps = done;
+            if done < req.coefs.len() {
+                denoise_by_rows(&sh, self.threads, &mut work, ctx, req.coefs, done);
             }
         }
         {

@@ -19,9 +19,18 @@ use crate::ops::conv1d::{self, Seq};
 use crate::ops::skinny_gemm::Precision;
 use crate::plan::{Conv1d, ConvTranspose1d, Extent, Op, Plan};
 
-/// All N denoising steps (`coefs`) of `ctx.rows` rows as a team on `pool`'s two workers, each
-/// op shared as `shares` says. Member 0 takes the first ⌈K/2⌉ rows of the ops shared by rows.
-pub(super) fn denoise(pool: &rayon::ThreadPool, sh: &Shared, shares: &[Share], work: LoopBufs, ctx: Ctx, coefs: &[StepCoefs]) {
+/// The denoising steps (`coefs`) of `ctx.rows` rows as a team on `pool`'s two workers, each op
+/// shared as `shares` says, until `handover` gives the rest to the row split: returns the steps
+/// it ran. Member 0 takes the first ⌈K/2⌉ rows of the ops shared by rows.
+pub(super) fn denoise(
+    pool: &rayon::ThreadPool,
+    sh: &Shared,
+    shares: &[Share],
+    handover: Handover,
+    work: &mut LoopBufs,
+    ctx: Ctx,
+    coefs: &[StepCoefs],
+) -> usize {
     let LoopBufs { bufs, row_lens, scratch, first_eps, spare } = work;
     let (plan, rows) = (sh.plan, ctx.rows);
     let n_bufs = plan.buffers.len();
@@ -47,13 +56,15 @@ pub(super) fn denoise(pool: &rayon::ThreadPool, sh: &Shared, shares: &[Share], w
     // rayon call could run member 1's job on its own stack.
     let barrier = &barrier;
     let (a, b) = ((&mut team_a, &mut rows_view_a), (&mut team_b, &mut rows_view_b));
-    pool.join(
-        move || run_member(sh, a.0, a.1, scratch_a, first_a, ctx, ctx_a, coefs, shares, 0, barrier),
-        move || run_member(sh, b.0, b.1, scratch_b, first_b, ctx, ctx_b, coefs, shares, 1, barrier),
+    let (steps, steps_b) = pool.join(
+        move || run_member(sh, a.0, a.1, scratch_a, first_a, ctx, ctx_a, coefs, shares, handover, 0, barrier),
+        move || run_member(sh, b.0, b.1, scratch_b, first_b, ctx, ctx_b, coefs, shares, handover, 1, barrier),
     );
+    debug_assert_eq!(steps, steps_b, "the team's members stopped at different steps");
     for bufs in [team_a, team_b, rows_view_a, rows_view_b] {
         spare.give(bufs.into_slots());
     }
+    steps
 }
 
 /// Raw slots over every buffer, whole, into `v` (a spare, [`super::SpareSlots::take`]): a denoising
@@ -111,7 +122,11 @@ impl<'a> Slot<'a> {
 /// `SPIN_BEFORE_SLEEP`, still behind the row split's 11–20): a team waits for a member that
 /// lost its core, the row split does not. So the threshold stays where the team wins clearly on
 /// a host to itself (K ≤ 3, at K = 1 by 1.35–2×); [`super::CpuOptions::denoise_split`] takes the team
-/// further on a host whose cores are the engine's (session 7: K = 5 0.373 → 0.320 ms).
+/// further on a host whose cores are the engine's (session 7: K = 5 0.373 → 0.320 ms). Since
+/// session 14 a team under `auto` also hands over to the row split when a member keeps losing
+/// its core (`SLEEPY_STEPS`), which took the contended K = 1 case to the row split's time; on
+/// this session's host the team and the row split were even at K = 5 (compact, 100 steps,
+/// denoising ms, three runs: 63.5 / 64.6 / 64.6 vs 65.9 / 66.1 / 67.8), so the threshold stays.
 pub fn team_max_rows(weights: Precision) -> usize {
     match weights {
         Precision::F32 => 3,
@@ -161,6 +176,36 @@ pub(super) fn shares_of(plan: &Plan) -> Vec<Share> {
 /// one, and from the other member itself.
 const SPIN_BEFORE_SLEEP: Duration = Duration::from_micros(50);
 
+/// The steps in a row in which a member slept at a meeting after a channel-split op (the other
+/// member came later than `SPIN_BEFORE_SLEEP`) that make a team hand over to the row split
+/// ([`Handover::WhenSlept`]). Those meetings follow equal halves of work, so a sleep there means
+/// the other member lost its core for a while (to another process, or to the hypervisor); the
+/// meeting before the first of them follows the rows' ops, where the members' rows differ by
+/// one (at K = 1 member 1 has none), and is not counted. Measured (session 14, compact, 100
+/// steps, every member's steps recorded): with two busy loops of another process on the two
+/// cores a member slept in nearly every step; with the host to itself (a busy host, other
+/// tenants outside this VM) in 4.5 % of 13,200 member-steps, three steps in a row 16 times.
+/// Denoising ms at K = 1, two runs each, this rule vs one sleepy step vs six in a row vs
+/// `team` (never) vs `rows`: host to itself 38.8 / 40.3 vs 48.9 / 47.6 vs 40.1 / 41.6 vs
+/// 42.3 / 41.7 vs 66.8 / 63.1; with the two busy loops 122 / 71 vs 121 / 119 vs 135 / 117 vs
+/// 145 / 149 vs 124 / 92.
+const SLEEPY_STEPS: usize = 3;
+
+/// When a denoising team hands the rest of a prediction's steps to the row split. The two compute
+/// the same numbers to the bit, so a prediction may change from one to the other between steps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Handover {
+    /// Never: the team runs every step ([`super::DenoiseSplit::Team`]).
+    Never,
+    /// After [`SLEEPY_STEPS`] steps in a row in which a member slept at a meeting after a
+    /// channel-split op: the other member keeps losing its core. The team then waits for it at
+    /// every meeting, 21 times a step; the row split does not ([`super::DenoiseSplit::Auto`]).
+    WhenSlept,
+    /// After this many steps, whatever the waits (the tests: a handover changes no number).
+    #[cfg(test)]
+    After(usize),
+}
+
 /// The two-member barrier of a denoising team: it spins, then sleeps (`SPIN_BEFORE_SLEEP`).
 struct Barrier {
     arrived: AtomicUsize,
@@ -170,6 +215,9 @@ struct Barrier {
     /// Per member: its thread, and whether it is going to sleep (so that the other wakes it).
     threads: [OnceLock<Thread>; 2],
     sleeping: [AtomicBool; 2],
+    /// The first step after which a member asked to hand the loop to the row split
+    /// ([`Barrier::ask_for_rows`]); `usize::MAX` while neither has.
+    rows_after: AtomicUsize,
 }
 
 impl Barrier {
@@ -180,7 +228,22 @@ impl Barrier {
             poisoned: AtomicBool::new(false),
             threads: [OnceLock::new(), OnceLock::new()],
             sleeping: [AtomicBool::new(false), AtomicBool::new(false)],
+            rows_after: AtomicUsize::new(usize::MAX),
         }
+    }
+
+    /// Asks that the team hand the loop to the row split after step `step`; called before the
+    /// meeting that decides `step` ([`Barrier::hands_over`]).
+    fn ask_for_rows(&self, step: usize) {
+        self.rows_after.fetch_min(step, Ordering::Relaxed);
+    }
+
+    /// After the meeting that decides `step`: whether a member asked to hand over by then. Both
+    /// members get the same answer: an ask made before the meeting is visible after it, and one
+    /// made after it is for a later step (a member asks only about the step it is in), which
+    /// leaves this answer as it was.
+    fn hands_over(&self, step: usize) -> bool {
+        self.rows_after.load(Ordering::Relaxed) <= step
     }
 
     /// Registers the calling thread as `member` (before its first wait).
@@ -190,8 +253,9 @@ impl Barrier {
 
     /// Returns once both members have called it; what either wrote before is visible after.
     /// While it waits, it asks for `ahead` (the weights its thread reads next) line by line, into
-    /// L2: the waiting is otherwise lost, and the weights come from L3 once per step.
-    fn wait(&self, member: usize, ahead: &[u8]) {
+    /// L2: the waiting is otherwise lost, and the weights come from L3 once per step. Returns
+    /// whether this member slept: the other came later than `SPIN_BEFORE_SLEEP`.
+    fn wait(&self, member: usize, ahead: &[u8]) -> bool {
         let generation = self.generation.load(Ordering::Acquire);
         if self.arrived.fetch_add(1, Ordering::AcqRel) == 1 {
             self.arrived.store(0, Ordering::Relaxed);
@@ -199,7 +263,7 @@ impl Barrier {
             if self.sleeping[1 - member].swap(false, Ordering::SeqCst) {
                 self.threads[1 - member].get().expect("both members joined").unpark();
             }
-            return;
+            return false;
         }
         let passed = || {
             assert!(!self.poisoned.load(Ordering::Relaxed), "the other denoising team member panicked");
@@ -210,7 +274,7 @@ impl Barrier {
         let mut start = None;
         for spins in 1u32.. {
             if passed() {
-                return;
+                return false;
             }
             match lines.next() {
                 #[cfg(target_arch = "x86_64")]
@@ -236,6 +300,7 @@ impl Barrier {
             std::thread::park_timeout(Duration::from_millis(1));
         }
         self.sleeping[member].store(false, Ordering::Relaxed);
+        true
     }
 }
 
@@ -270,12 +335,18 @@ fn run_member(
     row_ctx: Ctx,
     coefs: &[StepCoefs],
     shares: &[Share],
+    handover: Handover,
     member: usize,
     barrier: &Barrier,
-) {
+) -> usize {
     let _poison = PoisonOnPanic(barrier);
     barrier.join(member);
     let ops = &sh.plan.step;
+    // The meeting after this op decides whether the team hands over after the step.
+    let decides = shares.iter().rposition(|&s| s == Share::Channels);
+    // Whether this member slept at a meeting after a channel-split op since the last decision,
+    // and in how many steps in a row it has.
+    let (mut slept, mut sleepy_steps) = (false, 0);
     // This member's output channels of a convolution shared by channels.
     let part = |cout: usize, mid: usize| if member == 0 { 0..mid } else { mid..cout };
     let conv_part = |c: &Conv1d| part(c.cout, conv1d::channel_split(c.cout, conv1d::per_group(c)));
@@ -294,6 +365,7 @@ fn run_member(
     for (j, coefs) in coefs.iter().enumerate() {
         let ctx = Ctx { step: Some(coefs), ..ctx };
         let row_ctx = Ctx { step: Some(coefs), ..row_ctx };
+        let mut hand_over = false;
         for (i, op) in ops.iter().enumerate() {
             let next = (i + 1) % ops.len();
             if shares[i] == Share::Rows {
@@ -303,6 +375,9 @@ fn run_member(
                 // Only this member's rows: the other member's are its own until they meet.
                 run(sh, op, row_bufs, scratch, &row_ctx, 1);
                 if shares[next] == Share::Channels {
+                    // Not a sign of a lost core when it sleeps: the members' rows differ by one
+                    // (at K = 1 member 1 has none), and the first meeting also waits for member
+                    // 1's worker to wake up.
                     barrier.wait(member, mine(next));
                 }
                 continue;
@@ -345,16 +420,89 @@ fn run_member(
                 }
                 _ => unreachable!("shares_of shares only convolutions by channels"),
             }
-            barrier.wait(member, mine(next));
+            if Some(i) != decides {
+                slept |= barrier.wait(member, mine(next));
+                continue;
+            }
+            sleepy_steps = if slept { sleepy_steps + 1 } else { 0 };
+            let ask = match handover {
+                Handover::Never => false,
+                Handover::WhenSlept => sleepy_steps >= SLEEPY_STEPS,
+                #[cfg(test)]
+                Handover::After(steps) => j + 1 >= steps,
+            };
+            if ask {
+                barrier.ask_for_rows(j);
+            }
+            slept = barrier.wait(member, mine(next));
+            hand_over = barrier.hands_over(j);
+        }
+        // Both members finished the step's ops on their rows: the row split takes it from here.
+        if hand_over {
+            return j + 1;
         }
     }
+    coefs.len()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::backend::{Backend, RawPrediction, Request};
+    use crate::cpu::{CpuBackend, CpuOptions, DenoiseSplit};
+    use crate::model::sampler::Schedule;
+    use crate::noise::Noise;
     use crate::weights::WeightSource;
     use crate::{model, ModelConfig};
+
+    /// A team that hands over to the row split part way computes what the row split computes
+    /// from the first step, to the bit, at every step the handover can come after (the first,
+    /// one in the middle, the last but one, and at K = 1, 2 and 3: the team's members hold a
+    /// row each, or one holds none). `tests/cpu_denoise_split.rs` holds a whole team run, the
+    /// row split and one core to each other.
+    #[test]
+    fn a_team_that_hands_over_part_way_computes_what_the_row_split_does() {
+        let cfg = ModelConfig::preset("compact").unwrap();
+        let plan = model::build(&cfg, &WeightSource::init(3)).unwrap();
+        let bev = crate::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+        let coefs = Schedule::new(&cfg.schedule).coefs(5).unwrap();
+        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let run = |k: usize, split: DenoiseSplit, handover: Option<Handover>| {
+            two.install(|| {
+                let mut cpu = CpuBackend::with_options(&plan, k, CpuOptions { denoise_split: split, ..Default::default() });
+                if let Some(h) = handover {
+                    cpu.handover = h;
+                }
+                let mut out = RawPrediction::default();
+                let req = Request { samples: k, coefs: &coefs, noise: &Noise::Seeded(7) };
+                cpu.predict(&plan, &bev, &req, &mut out).unwrap();
+                (out, cpu.team_steps)
+            })
+        };
+        for k in [1, 2, 3] {
+            let (rows, team_steps) = run(k, DenoiseSplit::Rows, None);
+            assert_eq!(team_steps, 0, "the row split ran {team_steps} steps as a team");
+            for after in [1, 3, coefs.len() - 1] {
+                let (handed, team_steps) = run(k, DenoiseSplit::Team, Some(Handover::After(after)));
+                assert_eq!(team_steps, after, "K = {k}: the team was to hand over after {after} steps");
+                for (what, a, b) in [
+                    ("sample", &handed.sample, &rows.sample),
+                    ("first ε̂", &handed.first_eps, &rows.first_eps),
+                    ("trajectories", &handed.trajectories, &rows.trajectories),
+                ] {
+                    assert_eq!(a.len(), b.len(), "K = {k}, after {after}: {what}");
+                    let differ = a.iter().zip(b).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+                    assert_eq!(
+                        differ, 0,
+                        "K = {k}, handover after {after} steps: {differ} values of the {what} differ from the row split's"
+                    );
+                }
+            }
+            // Not vacuous: the steps moved the sample, and the whole team run is a team run.
+            assert!(rows.sample.iter().any(|v| v.abs() > 0.1), "K = {k}: the sample is near zero");
+            assert_eq!(run(k, DenoiseSplit::Team, None).1, coefs.len());
+        }
+    }
 
     /// The team's barrier orders the members' work whether the waiter spins or sleeps (a member
     /// that comes late by more than `SPIN_BEFORE_SLEEP`), and a member that panics while the
