@@ -9,6 +9,7 @@ use crate::error::Error;
 
 /// The bird's-eye-view raster: grid, metric extent and channel encodings (SPEC §2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BevConfig {
     /// Rows (H0) of the raster; row 0 is the far front.
     pub height: usize,
@@ -30,6 +31,7 @@ pub struct BevConfig {
 
 /// One backbone stage of bottleneck blocks; its first block has stride 2 and a downsample path.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct StageConfig {
     /// Bottleneck width `p`; the stage outputs `4 p` channels.
     pub planes: usize,
@@ -39,6 +41,7 @@ pub struct StageConfig {
 
 /// The conditioning encoder (SPEC §3).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EncoderConfig {
     /// Channels of the BEV raster (intensity, height, density, route, history).
     pub in_channels: usize,
@@ -58,6 +61,7 @@ pub struct EncoderConfig {
 
 /// The ConditionalUnet1D denoiser (SPEC §4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct UnetConfig {
     /// Per-waypoint dimensions of the sample (x, y).
     pub input_dim: usize,
@@ -73,6 +77,7 @@ pub struct UnetConfig {
 
 /// The DDPM noise schedule (diffusers `DDPMScheduler`, SPEC §5).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ScheduleConfig {
     pub num_train_timesteps: usize,
     /// Only `squaredcos_cap_v2` is implemented.
@@ -82,6 +87,7 @@ pub struct ScheduleConfig {
 
 /// Per-dimension min/max used to map waypoint deltas to `[-1, 1]` (SPEC §6).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TrajNorm {
     pub min: [f32; 2],
     pub max: [f32; 2],
@@ -141,6 +147,7 @@ impl std::str::FromStr for Modalities {
 /// The MTP baseline (Cui et al., ICRA 2019) in place of the denoiser: on the same encoder,
 /// `h = mish(W₁ c + b₁)`, M trajectories `[M, 2, T]` (normalised deltas) and M mode logits from `h`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct MtpConfig {
     pub modes: usize,
     pub hidden: usize,
@@ -148,6 +155,7 @@ pub struct MtpConfig {
 
 /// Every dimension of the network. Two presets share the topology: [`ModelConfig::paper`], [`ModelConfig::compact`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ModelConfig {
     /// Preset name the config was derived from (informational).
     pub name: String,
@@ -165,6 +173,29 @@ pub struct ModelConfig {
     /// `schedule` are not used.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mtp: Option<MtpConfig>,
+}
+
+/// Upper bounds on a config's sizes, checked by [`ModelConfig::validate`]: far beyond any
+/// TopoDiffuser network (the paper's sizes are in the comments), and small enough that the
+/// products the model builder and the executors form from them (a feature map's floats, a
+/// weight's, K rows of a buffer) stay far inside `usize`, so that a corrupt or hostile config is
+/// refused by name instead of wrapping around or asking for terabytes.
+pub mod limits {
+    /// Rows or columns of the BEV raster (paper: 300 × 400).
+    pub const BEV_SIDE: usize = 8192;
+    /// Pixels of the BEV raster, H × W (paper: 120,000).
+    pub const BEV_PIXELS: usize = 1 << 22;
+    /// Any channel width: stem, `4 × planes`, lateral, conv7, MLP, U-Net, step embedding, MTP
+    /// hidden (paper: at most 384).
+    pub const WIDTH: usize = 4096;
+    /// Layers in a list: blocks per stage, header convs, MLP layers, U-Net levels (paper: 6).
+    pub const DEPTH: usize = 64;
+    /// Waypoints per trajectory (paper: 8).
+    pub const WAYPOINTS: usize = 1024;
+    /// The U-Net's Conv1d kernel size (paper: 3).
+    pub const KERNEL: usize = 31;
+    /// Modes of the MTP baseline (the shipped one: 5).
+    pub const MODES: usize = 1024;
 }
 
 /// Spatial size after a stride-2, pad-1, kernel-3 (or 1x1 stride-2) convolution: rounds up.
@@ -236,13 +267,24 @@ impl ModelConfig {
         match name {
             "paper" => Ok(Self::paper()),
             "compact" => Ok(Self::compact()),
-            other => Err(Error::Config(format!("unknown preset `{other}` (expected `paper` or `compact`)"))),
+            other => Err(Error::arg("preset", format!("expected `paper` or `compact`, got `{other}`"))),
         }
     }
 
-    /// Parses the JSON stored in a weights file's metadata and validates it.
+    /// Parses the JSON stored in a weights file's metadata and validates it. A field of the
+    /// wrong type, a missing one or one the config does not have is refused, naming it.
     pub fn from_json(json: &str) -> Result<Self, Error> {
-        let cfg: ModelConfig = serde_json::from_str(json).map_err(|e| Error::Config(format!("not a valid ModelConfig: {e}")))?;
+        let cfg: ModelConfig = serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(json)).map_err(|e| {
+            let field = e.path().to_string();
+            let inner = e.into_inner();
+            if !inner.is_data() || field == "." {
+                return Error::Config(format!("not a valid ModelConfig: {inner}"));
+            }
+            // serde_json's message ends in the position; the field names the place better.
+            let what = inner.to_string();
+            let what = what.split(" at line ").next().unwrap_or(&what).to_string();
+            Error::Config(format!("config field `{field}`: {what}"))
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -282,6 +324,7 @@ impl ModelConfig {
         let bad = |field: &str, want: &str| Err(Error::Config(format!("config field `{field}`: expected {want}")));
         let e = &self.encoder;
         let u = &self.unet;
+        self.check_limits()?;
         if self.bev.height == 0 || self.bev.width == 0 {
             return bad("bev.height/width", "positive sizes");
         }
@@ -292,6 +335,20 @@ impl ModelConfig {
         for (field, [lo, hi]) in [("bev.x_range", b.x_range), ("bev.y_range", b.y_range), ("bev.z_range", b.z_range)] {
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
                 return bad(field, "[min, max] in metres with min < max");
+            }
+        }
+        // The raster covers its extent exactly: a pixel is `resolution` metres on each axis.
+        for (field, [lo, hi], cells, axis) in [("bev.width", b.x_range, b.width, "x_range"), ("bev.height", b.y_range, b.height, "y_range")]
+        {
+            let fit = (hi - lo) / b.resolution;
+            if (fit - cells as f64).abs() > 1e-6 * fit.max(1.0) {
+                return bad(
+                    field,
+                    &format!(
+                        "bev.{axis} / bev.resolution = ({hi} - {lo}) / {} = {fit} pixels, got {cells} (the raster must cover its extent at its resolution)",
+                        b.resolution
+                    ),
+                );
             }
         }
         if !b.density_saturation.is_finite() || b.density_saturation <= 1.0 {
@@ -365,6 +422,60 @@ impl ModelConfig {
             if m.modes == 0 || m.hidden == 0 {
                 return bad("mtp", "modes >= 1 and hidden >= 1");
             }
+        }
+        Ok(())
+    }
+
+    /// The sizes against [`limits`], first of all checks: everything after may multiply them.
+    fn check_limits(&self) -> Result<(), Error> {
+        let over = |field: &str, got: usize, most: usize| {
+            Err(Error::Config(format!("config field `{field}`: expected at most {most}, got {got} (config::limits)")))
+        };
+        let (b, e, u) = (&self.bev, &self.encoder, &self.unet);
+        for (field, got) in [("bev.height", b.height), ("bev.width", b.width)] {
+            if got > limits::BEV_SIDE {
+                return over(field, got, limits::BEV_SIDE);
+            }
+        }
+        if b.height * b.width > limits::BEV_PIXELS {
+            return over("bev.height × bev.width", b.height * b.width, limits::BEV_PIXELS);
+        }
+        let mut widths: Vec<(String, usize)> = vec![("encoder.stem_channels".into(), e.stem_channels)];
+        widths.extend(e.stages.iter().enumerate().map(|(i, s)| (format!("encoder.stages[{i}].planes × 4"), s.planes.saturating_mul(4))));
+        widths.extend(e.lateral.iter().enumerate().map(|(i, &w)| (format!("encoder.lateral[{i}]"), w)));
+        widths.push(("encoder.conv7_channels".into(), e.conv7_channels));
+        widths.extend(e.mlp.iter().enumerate().map(|(i, &w)| (format!("encoder.mlp[{i}]"), w)));
+        widths.extend(u.down_dims.iter().enumerate().map(|(i, &w)| (format!("unet.down_dims[{i}]"), w)));
+        widths.push(("unet.step_embed_dim".into(), u.step_embed_dim));
+        widths.push(("unet.n_groups".into(), u.n_groups));
+        if let Some(m) = &self.mtp {
+            widths.push(("mtp.hidden".into(), m.hidden));
+        }
+        for (field, got) in widths {
+            if got > limits::WIDTH {
+                return over(&field, got, limits::WIDTH);
+            }
+        }
+        let mut depths: Vec<(String, usize)> = vec![
+            ("encoder.stages (stages)".into(), e.stages.len()),
+            ("encoder.header_convs".into(), e.header_convs),
+            ("encoder.mlp (layers)".into(), e.mlp.len()),
+            ("unet.down_dims (levels)".into(), u.down_dims.len()),
+        ];
+        depths.extend(e.stages.iter().enumerate().map(|(i, s)| (format!("encoder.stages[{i}].blocks"), s.blocks)));
+        for (field, got) in depths {
+            if got > limits::DEPTH {
+                return over(&field, got, limits::DEPTH);
+            }
+        }
+        if self.waypoints > limits::WAYPOINTS {
+            return over("waypoints", self.waypoints, limits::WAYPOINTS);
+        }
+        if u.kernel_size > limits::KERNEL {
+            return over("unet.kernel_size", u.kernel_size, limits::KERNEL);
+        }
+        if let Some(m) = self.mtp.as_ref().filter(|m| m.modes > limits::MODES) {
+            return over("mtp.modes", m.modes, limits::MODES);
         }
         Ok(())
     }

@@ -223,13 +223,33 @@ impl DatasetReader {
         Ok(DatasetReader { root: root.to_path_buf(), config, sequences: counts.keys().cloned().collect() })
     }
 
+    /// The records of sequence `seq`, refusing one whose future has another count of waypoints
+    /// than the config's, whose route has fewer than 2 points, or with a non-finite coordinate:
+    /// the error names the file, the line and the record's id.
     pub fn records(&self, seq: &str) -> Result<Vec<SampleRecord>> {
         let path = self.root.join(seq).join("samples.jsonl");
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let waypoints = self.config.waypoints;
         text.lines()
             .enumerate()
             .filter(|(_, l)| !l.trim().is_empty())
-            .map(|(i, l)| serde_json::from_str(l).map_err(|e| Error::input(&path, format!("line {}: {e}", i + 1))))
+            .map(|(i, l)| {
+                let bad = |what: String| Error::input(&path, format!("line {}: {what}", i + 1));
+                let r: SampleRecord = serde_json::from_str(l).map_err(|e| bad(e.to_string()))?;
+                let bad = |what: String| bad(format!("record `{}`: {what}", r.id));
+                if r.future.len() != waypoints {
+                    return Err(bad(format!("field `future`: expected {waypoints} waypoints (the config's), got {}", r.future.len())));
+                }
+                if r.route.len() < 2 {
+                    return Err(bad(format!("field `route`: expected at least 2 points, got {}", r.route.len())));
+                }
+                for (field, line) in [("history", &r.history), ("future", &r.future), ("route", &r.route)] {
+                    if let Some(j) = line.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+                        return Err(bad(format!("field `{field}`: point {j} is not finite")));
+                    }
+                }
+                Ok(r)
+            })
             .collect()
     }
 

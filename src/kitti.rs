@@ -72,8 +72,13 @@ fn read_text(path: &Path) -> Result<String> {
         .map_err(|e| Error::input(path, format!("expected UTF-8 text, found invalid UTF-8 at byte {}", e.utf8_error().valid_up_to())))
 }
 
+/// How far a pose's rotation may be from orthonormal, max |RᵀR − I|: the published poses of
+/// sequences 00–10 (7 significant digits) are within 3e-7 of it.
+const ROTATION_TOLERANCE: f64 = 1e-4;
+
 /// Reads a KITTI odometry pose file: one pose per non-blank line, 12 whitespace-separated finite
-/// floats (row-major 3x4 camera-0 pose). Errors name the 1-based line.
+/// floats (row-major 3x4 camera-0 pose) whose 3x3 part is a rotation. Errors name the 1-based
+/// line.
 pub fn read_poses(path: &Path) -> Result<Vec<Matrix4<f64>>> {
     let text = read_text(path)?;
     let mut poses = Vec::new();
@@ -98,7 +103,16 @@ pub fn read_poses(path: &Path) -> Result<Vec<Matrix4<f64>>> {
         if n != 12 {
             return Err(bad(format!("found {n} field(s)")));
         }
-        poses.push(Matrix4::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], v[11], 0.0, 0.0, 0.0, 1.0));
+        let pose = Matrix4::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], v[11], 0.0, 0.0, 0.0, 1.0);
+        let r = pose.fixed_view::<3, 3>(0, 0);
+        let off = (r.transpose() * r - nalgebra::Matrix3::identity()).abs().max();
+        if off > ROTATION_TOLERANCE || r.determinant() <= 0.0 {
+            return Err(bad(format!(
+                "fields 1-3, 5-7 and 9-11 are not a rotation (max |RᵀR - I| = {off:.1e}, det R = {:.3}; expected an orthonormal R with det 1)",
+                r.determinant()
+            )));
+        }
+        poses.push(pose);
     }
     if poses.is_empty() {
         return Err(Error::input(path, "expected at least one pose line (12 numbers), found none"));

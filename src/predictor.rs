@@ -62,7 +62,8 @@ pub fn check_samples(k: usize) -> Result<()> {
 pub struct PredictOptions {
     /// K: how many trajectories to draw, `1..=` the `max_samples` the predictor was built for.
     pub samples: usize,
-    /// N: DDPM denoising steps, `1..=` the schedule's training steps (ignored by the MTP baseline).
+    /// N: DDPM denoising steps, `1..=` the schedule's training steps (checked, then ignored, by
+    /// the MTP baseline).
     pub steps: usize,
     /// The sampler's noise: seeded (the default, seed 0) or supplied.
     pub noise: Noise,
@@ -335,6 +336,12 @@ impl Predictor {
         }
         self.check_rows(opts.samples)?;
         if let Some(m) = &self.plan.mtp {
+            // Nothing is sampled, but a request the diffusion model would refuse is refused
+            // here too, rather than silently ignored.
+            self.schedule.timesteps(opts.steps)?;
+            if matches!(opts.noise, Noise::Supplied { .. }) {
+                return Err(Error::arg("noise", "the MTP baseline samples nothing: supplied noise does not apply (pass a seed)"));
+            }
             return self.predict_mtp(bev, opts.samples, m.modes, out);
         }
         if self.coefs.0 != Some(opts.steps) {
@@ -358,8 +365,9 @@ impl Predictor {
         Ok(())
     }
 
-    /// The MTP baseline: one pass, no sampling (steps and noise do not apply); the `samples`
-    /// most probable of its `modes` trajectories, most probable first.
+    /// The MTP baseline: one pass, no sampling (the steps, checked as for the diffusion model,
+    /// and the seed do not apply); the `samples` most probable of its `modes` trajectories, most
+    /// probable first.
     fn predict_mtp(&mut self, bev: &[f32], samples: usize, modes: usize, out: &mut Prediction) -> Result<()> {
         let req = Request { samples: modes, coefs: &[], noise: &Noise::Seeded(0) };
         let raw = &mut self.raw;

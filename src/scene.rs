@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use crate::bev::{self, Bev, RasterScratch};
-use crate::config::BevConfig;
+use crate::config::{BevConfig, ModelConfig};
 use crate::error::{Error, Result};
 use crate::kitti;
 use crate::weights::TensorFile;
@@ -21,10 +21,13 @@ pub struct Scene {
 
 impl Scene {
     /// A scene from points and polylines already in memory (a live sensor's, say), refusing what
-    /// [`Scene::load`] refuses in files: a non-finite value, a reflectance off KITTI's 0–1 scale,
-    /// a route of fewer than 2 points. The errors name the argument (`points`, `history`,
-    /// `route`) and the point.
+    /// [`Scene::load`] refuses in files: no points, a non-finite value, a reflectance off
+    /// KITTI's 0–1 scale, a route of fewer than 2 points. The errors name the argument
+    /// (`points`, `history`, `route`) and the point.
     pub fn new(points: Vec<[f32; 4]>, history: Vec<[f64; 2]>, route: Vec<[f64; 2]>) -> Result<Self> {
+        if points.is_empty() {
+            return Err(Error::arg("points", "an empty scan: expected the LiDAR's points"));
+        }
         if let Some((i, what)) = points.iter().enumerate().find_map(|(i, p)| kitti::point_problem(p).map(|w| (i, w))) {
             return Err(Error::arg("points", format!("point {i} {what}")));
         }
@@ -55,10 +58,12 @@ impl Scene {
         bev::rasterize(cfg, &self.points, &self.history, &self.route)
     }
 
-    /// [`Scene::rasterize`], refusing a route, or a history of two or more points, that draws no
-    /// pixel on the grid: points given in another frame than the ego's (world or map
-    /// coordinates), or far outside the raster, would otherwise leave the channel empty and the
-    /// prediction silently blind to it. The error is [`Error::Arg`] named `route` or `history`.
+    /// [`Scene::rasterize`], refusing a scan, a route or a non-empty history that draws no pixel
+    /// on the grid: points given in another frame than the ego's (world or map coordinates), in
+    /// other units (millimetres), or far outside the raster, would otherwise leave the channel
+    /// empty and the prediction silently blind to it. A history of one point is refused too: a
+    /// polyline of one point draws nothing (as OpenCV's, which the model was trained with). The
+    /// error is [`Error::Arg`] named `scan`, `route` or `history`.
     pub fn rasterize_checked(&self, cfg: &BevConfig) -> Result<Bev> {
         let mut raster = Bev::zeros(cfg.height, cfg.width);
         self.rasterize_checked_into(cfg, &mut raster, &mut RasterScratch::default())?;
@@ -76,8 +81,27 @@ impl Scene {
                 cfg.x_range[0], cfg.x_range[1], cfg.y_range[0], cfg.y_range[1]
             )
         };
+        if blank(bev::CH_DENSITY) {
+            return Err(Error::arg(
+                "scan",
+                format!(
+                    "none of the scan's {} points falls on the grid with a height in [{}, {}] m: expected x, y, z in metres in \
+                     the velodyne frame (x forward, y left), crossing the grid (ego x in [{}, {}), y in [{}, {}))",
+                    self.points.len(),
+                    cfg.z_range[0],
+                    cfg.z_range[1],
+                    cfg.x_range[0],
+                    cfg.x_range[1],
+                    cfg.y_range[0],
+                    cfg.y_range[1]
+                ),
+            ));
+        }
         if blank(bev::CH_ROUTE) {
             return Err(Error::arg("route", format!("the route draws no pixel on the grid: {}", frame())));
+        }
+        if self.history.len() == 1 {
+            return Err(Error::arg("history", "one point draws no line: expected no points, or at least 2 (past keyframes, oldest first)"));
         }
         if self.history.len() >= 2 && blank(bev::CH_HISTORY) {
             return Err(Error::arg("history", format!("the history draws no pixel on the grid: {}", frame())));
@@ -92,11 +116,34 @@ fn short_route(route: &[[f64; 2]]) -> Option<String> {
 }
 
 /// Reads the tensor `bev` `[5, H, W]` of a raster file written by `topodiffuser bev`, refusing
-/// values outside the rasteriser's range, 0 to 1 in every channel.
+/// values outside the rasteriser's range, 0 to 1 in every channel, a blank route channel (as
+/// [`Scene::rasterize_checked`] does), and a file whose metadata records another grid than
+/// `cfg` (a raster of the same size at another resolution or extent would be read as this one).
 pub fn read_bev_file(path: &Path, cfg: &BevConfig) -> Result<Vec<f32>> {
-    let data = TensorFile::open(path)?.f32("bev", &[5, cfg.height, cfg.width])?;
+    let file = TensorFile::open(path)?;
+    if let Some(json) = file.metadata.get(crate::weights::META_CONFIG) {
+        let theirs = ModelConfig::from_json(json).map_err(|e| Error::input(path, format!("metadata `config`: {}", e.into_detail())))?.bev;
+        let differ = bev_fields_differing(cfg, &theirs);
+        if !differ.is_empty() {
+            return Err(Error::input(path, format!("the raster's grid differs from the model's: {}", differ.join(", "))));
+        }
+    }
+    let data = file.f32("bev", &[5, cfg.height, cfg.width])?;
     if let Some((ch, row, col, v)) = bev::out_of_range(&data, cfg.height, cfg.width) {
         return Err(Error::input(path, format!("tensor `bev`: channel {ch}, row {row}, column {col} is {v}: expected 0 to 1")));
     }
+    let cells = cfg.height * cfg.width;
+    if data[bev::CH_ROUTE * cells..][..cells].iter().all(|&v| v == 0.0) {
+        return Err(Error::input(path, format!("tensor `bev`: the route channel ({}) is blank: expected the route drawn", bev::CH_ROUTE)));
+    }
     Ok(data)
+}
+
+/// The fields of `theirs` that differ from `ours`, as `field ours vs theirs`.
+pub fn bev_fields_differing(ours: &BevConfig, theirs: &BevConfig) -> Vec<String> {
+    let (ours, theirs) = (serde_json::to_value(ours).expect("a BevConfig serialises"), serde_json::to_value(theirs).expect("serialises"));
+    (ours.as_object().expect("a struct").iter())
+        .filter(|(field, v)| theirs.get(field.as_str()) != Some(*v))
+        .map(|(field, v)| format!("bev.{field} {v} vs {}", theirs[field.as_str()]))
+        .collect()
 }

@@ -283,6 +283,63 @@ fn reflectance_and_raster_values_out_of_range_are_refused() {
     fails_naming((out.0, out.2), &["bev_out_of_range", "channel 3", "column 5", "0 to 1"]);
 }
 
+#[test]
+fn a_raster_of_another_grid_or_without_a_route_is_refused() {
+    let w = weights().to_str().unwrap();
+    let made = tmp("made.safetensors");
+    let s = good();
+    let (ok, _, err) = run(&[
+        "bev",
+        "--weights",
+        w,
+        "--scan",
+        s.scan.to_str().unwrap(),
+        "--history",
+        s.history.to_str().unwrap(),
+        "--route",
+        s.route.to_str().unwrap(),
+        "--out",
+        made.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = run(&["predict", "--weights", w, "--bev", made.to_str().unwrap(), "--samples", "1", "--steps", "2"]);
+    assert!(ok, "the raster `bev` wrote: {err}");
+    // The same [5, 150, 200] at 0.16 m over a quarter of the extent: read as the model's grid,
+    // every pixel would be twice as far from the ego as it is.
+    let mut file = topodiffuser::weights::TensorFile::open(&made).unwrap();
+    let bev = file.f32("bev", &[5, 150, 200]).unwrap();
+    let mut cfg = topodiffuser::ModelConfig::compact();
+    (cfg.bev.resolution, cfg.bev.x_range, cfg.bev.y_range) = (0.16, [-16.0, 16.0], [-8.0, 16.0]);
+    file.metadata.insert("config".into(), cfg.to_json());
+    let fine = tmp("fine_grid_bev.safetensors");
+    topodiffuser::weights::write_f32(&fine, &[("bev".into(), vec![5, 150, 200], bev.clone())], file.metadata.clone()).unwrap();
+    let out = run(&["predict", "--weights", w, "--bev", fine.to_str().unwrap()]);
+    fails_naming((out.0, out.2), &["fine_grid_bev.safetensors", "grid differs", "bev.resolution 0.32 vs 0.16", "bev.x_range"]);
+    // A raster without its route channel: the model would predict blind to the route.
+    let mut blank = bev;
+    blank[3 * 150 * 200..4 * 150 * 200].fill(0.0);
+    let path = tmp("no_route_bev.safetensors");
+    topodiffuser::weights::write_f32(&path, &[("bev".into(), vec![5, 150, 200], blank)], Default::default()).unwrap();
+    let out = run(&["predict", "--weights", w, "--bev", path.to_str().unwrap()]);
+    fails_naming((out.0, out.2), &["no_route_bev.safetensors", "route channel (3) is blank"]);
+}
+
+#[test]
+fn a_scan_off_the_grid_or_a_one_point_history_is_refused() {
+    let real = std::fs::read(good().scan).unwrap();
+    let mut mm = Vec::with_capacity(real.len());
+    for p in real.chunks_exact(16) {
+        let v: Vec<f32> = p.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+        for x in [v[0] * 1000.0, v[1] * 1000.0, v[2] * 1000.0, v[3]] {
+            mm.extend(x.to_le_bytes());
+        }
+    }
+    let scan = write("millimetres.bin", &mm);
+    fails_naming(predict(&Inputs { scan, ..good() }, weights(), &[]), &["millimetres.bin", "falls on the grid", "metres"]);
+    let one = write("one_point_history.csv", b"x,y\n4000.0,9000.0\n");
+    fails_naming(predict(&Inputs { history: one, ..good() }, weights(), &[]), &["one_point_history.csv", "one point draws no line"]);
+}
+
 /// The untrained checkpoint with its safetensors header (parsed) changed by `edit`, written as
 /// `name`.
 fn with_header(name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
@@ -315,16 +372,36 @@ fn with_config(name: &str, pointer: &str, value: serde_json::Value) -> PathBuf {
 #[test]
 fn config_metadata_out_of_range_is_refused_before_it_runs() {
     use serde_json::json;
-    for (name, pointer, value, field) in [
-        ("wide_lines.safetensors", "/bev/line_width_m", json!(1e9), "bev.line_width_m"),
-        ("huge_norm.safetensors", "/traj_norm/max", json!([1e38, 1e38]), "traj_norm"),
-        ("reversed_x.safetensors", "/bev/x_range", json!([32.0, -32.0]), "bev.x_range"),
-        ("flat_density.safetensors", "/bev/density_saturation", json!(0.0), "bev.density_saturation"),
+    let schedule_with = |extra: (&str, serde_json::Value)| {
+        let mut s = json!({"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2", "clip_sample_range": 1.0});
+        s[extra.0] = extra.1;
+        s
+    };
+    for (name, pointer, value, needles) in [
+        ("wide_lines.safetensors", "/bev/line_width_m", json!(1e9), &["bev.line_width_m"][..]),
+        ("huge_norm.safetensors", "/traj_norm/max", json!([1e38, 1e38]), &["traj_norm"]),
+        ("reversed_x.safetensors", "/bev/x_range", json!([32.0, -32.0]), &["bev.x_range"]),
+        ("flat_density.safetensors", "/bev/density_saturation", json!(0.0), &["bev.density_saturation"]),
+        // Sizes that would wrap around or ask for gigabytes, refused before anything is allocated.
+        ("tall.safetensors", "/bev/height", json!(1u64 << 33), &["bev.height", "at most 8192", "8589934592"]),
+        ("long_future.safetensors", "/waypoints", json!(1u64 << 30), &["waypoints", "at most 1024"]),
+        ("wide_stem.safetensors", "/encoder/stem_channels", json!(1u64 << 40), &["encoder.stem_channels", "at most 4096"]),
+        // A grid that does not cover its extent at its resolution (compact: 200 columns of 0.32 m).
+        ("fine_grid.safetensors", "/bev/resolution", json!(0.16), &["bev.width", "400", "got 200"]),
+        ("wide_x.safetensors", "/bev/x_range", json!([-100.0, 100.0]), &["bev.width", "bev.x_range", "625"]),
+        // A field of the wrong type, or one the config does not have (a typo), is named.
+        ("float_height.safetensors", "/bev/height", json!(150.5), &["config field `bev.height`", "expected usize"]),
+        (
+            "typo.safetensors",
+            "/schedule",
+            schedule_with(("prediction_typ", json!("epsilon"))),
+            &["schedule.prediction_typ", "unknown field"],
+        ),
     ] {
         let out = predict_command(&good(), &with_config(name, pointer, value), &[]).output().unwrap();
         let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr).to_string());
         assert!(stdout.is_empty(), "{name}: ran before refusing: {stdout}");
-        fails_naming((out.status.success(), stderr), &[name, "metadata `config`", field]);
+        fails_naming((out.status.success(), stderr), &[&[name, "metadata `config`"][..], needles].concat());
     }
     let maybe = with_metadata("maybe_trained.safetensors", |m| {
         m.insert("trained".into(), "maybe".into());

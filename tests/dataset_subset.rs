@@ -74,3 +74,32 @@ fn a_dataset_without_meta_is_refused_by_name() {
     let msg = DatasetReader::open(&dir).err().unwrap().to_string();
     assert!(msg.contains("meta.json"), "{msg}");
 }
+
+#[test]
+fn a_record_that_does_not_fit_the_config_is_refused_by_file_line_and_id() {
+    let root = write("ds_bad", 7);
+    let path = root.join("07/samples.jsonl");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let edit = |line: usize, f: &dyn Fn(&mut serde_json::Value)| {
+        let mut lines: Vec<String> = text.lines().map(String::from).collect();
+        let mut rec: serde_json::Value = serde_json::from_str(&lines[line]).unwrap();
+        f(&mut rec);
+        lines[line] = rec.to_string();
+        std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+        rec["id"].as_str().unwrap().to_string()
+    };
+    let reader = DatasetReader::open(&root).unwrap();
+    let refused = |needles: &[&str]| {
+        let msg = reader.records("07").unwrap_err().to_string();
+        for n in needles {
+            assert!(msg.contains(n), "`{n}` missing from: {msg}");
+        }
+        assert!(msg.contains("samples.jsonl"), "{msg}");
+    };
+    let id = edit(1, &|r| r["future"].as_array_mut().unwrap().truncate(3));
+    refused(&["line 2", &id, "field `future`", "expected 8 waypoints", "got 3"]);
+    let id = edit(2, &|r| r["route"].as_array_mut().unwrap().truncate(1));
+    refused(&["line 3", &id, "field `route`", "at least 2 points, got 1"]);
+    std::fs::write(&path, &text).unwrap();
+    assert_eq!(reader.records("07").unwrap().len(), 3, "the untouched file reads");
+}

@@ -149,6 +149,21 @@ fn malformed_pose_and_time_files_name_the_line() {
     let p = d.join("times.txt");
     std::fs::write(&p, "0.0\n0.1\n0.2 0.3\n").unwrap();
     assert_input_err(kitti::read_times(&p), &p, &["line 3", "timestamp"]);
+    // A zeroed rotation (every history, future and route would collapse to the origin), a
+    // scaled one, and a reflection.
+    for (name, line) in [
+        ("zero_rotation.txt", "0 0 0 5 0 0 0 1 0 0 0 2"),
+        ("scaled.txt", "2 0 0 0 0 2 0 0 0 0 2 0"),
+        ("mirror.txt", "-1 0 0 0 0 1 0 0 0 0 1 0"),
+    ] {
+        let p = d.join(name);
+        std::fs::write(&p, format!("{good}\n{line}\n")).unwrap();
+        assert_input_err(kitti::read_poses(&p), &p, &["line 2", "not a rotation"]);
+    }
+    // A rotation about z by 30° is one, to 7 printed digits.
+    let p = d.join("rotated.txt");
+    std::fs::write(&p, "0.8660254 -0.5 0 3 0.5 0.8660254 0 4 0 0 1 0\n").unwrap();
+    assert_eq!(kitti::read_poses(&p).unwrap().len(), 1);
     let p = d.join("trailing_blank.txt");
     std::fs::write(&p, format!("{good}\n{good}\n\n")).unwrap();
     assert_eq!(kitti::read_poses(&p).unwrap().len(), 2);

@@ -49,7 +49,7 @@ fn check(backend: BackendChoice) {
     let ranked = f.ranked();
     let what = p.backend_name().to_string();
     for k in [ranked.len(), 2] {
-        // Steps and noise do not apply to the MTP head: any value gives the same answer.
+        // Steps and the seed do not apply to the MTP head: any valid value gives the same answer.
         let out = p.predict(&bev, &PredictOptions { samples: k, steps: 7, noise: Noise::Seeded(3) }).unwrap();
         assert_close(&out.road_map, &f.t("road_map"), &format!("{what} road_map"));
         assert_close(&out.cond, &f.t("c"), &format!("{what} c"));
@@ -61,13 +61,23 @@ fn check(backend: BackendChoice) {
             let per = x0.len();
             assert_close(&out.sample_norm[i * per..][..per], x0, &format!("{what} mode {i} deltas"));
             let got: Vec<f64> = out.trajectories[i].iter().flatten().copied().collect();
-            let err = got.iter().zip(traj).map(|(a, b)| (a - *b as f64).abs()).fold(0f64, f64::max);
+            let err = common::worst(got.iter().zip(traj).map(|(a, b)| (a - *b as f64).abs()));
             assert!(err <= TRAJ_M, "{what} mode {i}: trajectory error {err:.2e} m > {TRAJ_M:.0e} m");
         }
         assert!(probs.windows(2).all(|w| w[0] >= w[1]), "{what}: modes sorted by probability");
     }
     let too_many = p.predict(&bev, &PredictOptions { samples: ranked.len() + 1, ..Default::default() });
     assert!(matches!(too_many, Err(Error::Arg { .. })), "{too_many:?}");
+    // What the diffusion model would refuse is refused here too, not ignored: a step count off
+    // the schedule, and supplied noise (which the MTP head has no use for).
+    for steps in [0, 101] {
+        let r = p.predict(&bev, &PredictOptions { samples: 1, steps, noise: Noise::Seeded(0) });
+        assert!(matches!(r, Err(Error::Arg { name: "steps", .. })), "{what}, {steps} steps: {r:?}");
+    }
+    let t = p.config().waypoints;
+    let noise = Noise::Supplied { samples: 1, steps: 10, waypoints: t, x_t: vec![0.0; t * 2], z: vec![0.0; 10 * t * 2] };
+    let r = p.predict(&bev, &PredictOptions { samples: 1, steps: 10, noise });
+    assert!(matches!(r, Err(Error::Arg { name: "noise", .. })), "{what}, supplied noise: {r:?}");
 }
 
 #[test]

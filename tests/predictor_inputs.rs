@@ -36,6 +36,9 @@ fn an_in_memory_scene_is_refused_as_its_files_would_be() {
     let (name, what) = arg_error(Scene::new(good, vec![], vec![[0.0, 1.0]]));
     assert_eq!(name, "route");
     assert!(what.contains("at least 2 points, got 1"), "{what}");
+    let (name, what) = arg_error(Scene::new(vec![], vec![], route()));
+    assert_eq!(name, "points");
+    assert!(what.contains("empty scan"), "{what}");
 }
 
 #[test]
@@ -47,6 +50,18 @@ fn a_route_off_the_grid_is_refused_by_name_and_a_raster_off_its_range_is_found()
     let (name, what) = arg_error(scene.rasterize_checked(&cfg));
     assert_eq!(name, "route");
     assert!(what.contains("draws no pixel") && what.contains("ego frame"), "{what}");
+    // A scan in millimetres: every point lands kilometres off the grid.
+    let mm = Scene::new(vec![[10_000.0, 2_000.0, -1_000.0, 0.4], [6_000.0, -3_000.0, 500.0, 0.9]], vec![], route()).unwrap();
+    let (name, what) = arg_error(mm.rasterize_checked(&cfg));
+    assert_eq!(name, "scan");
+    assert!(what.contains("none of the scan's 2 points falls on the grid") && what.contains("metres"), "{what}");
+    // A history of one point draws nothing, wherever it is.
+    for one in [[0.0, -2.0], [4000.0, 9000.0]] {
+        let scene = Scene::new(vec![[10.0, 2.0, -1.0, 0.4]], vec![one], route()).unwrap();
+        let (name, what) = arg_error(scene.rasterize_checked(&cfg));
+        assert_eq!(name, "history");
+        assert!(what.contains("one point draws no line"), "{what}");
+    }
     let scene = Scene::new(vec![[10.0, 2.0, -1.0, 0.4]], vec![], route()).unwrap();
     let mut raster = scene.rasterize_checked(&cfg).unwrap();
     assert_eq!(bev::out_of_range(&raster.data, raster.height, raster.width), None);

@@ -34,7 +34,8 @@ NOISE_SEED = 2
 def _small(name, h, w, stem, stages, lateral, header_convs, conv7, mlp, down_dims, kernel, groups, sed):
     c = M.paper_config()
     c["name"] = name
-    c["bev"].update(height=h, width=w, resolution=2.0, x_range=[-32.0, 32.0], y_range=[-16.0, 32.0])
+    # 2 m pixels over an extent the grid covers exactly, 16 m of it behind the ego (as the paper's).
+    c["bev"].update(height=h, width=w, resolution=2.0, x_range=[-w * 1.0, w * 1.0], y_range=[-16.0, h * 2.0 - 16.0])
     c["encoder"].update(
         stem_channels=stem,
         stages=[{"planes": p, "blocks": b} for p, b in stages],

@@ -162,6 +162,17 @@ def validate_config(cfg: dict) -> None:
             *[s["planes"] for s in e["stages"]], *[s["blocks"] for s in e["stages"]]]
     if any(not isinstance(v, int) or isinstance(v, bool) or v < 0 for v in ints):
         bad("(integer field)", "non-negative integers (serde reads usize)")
+    # config::limits in src/config.rs, the sizes a config may name.
+    for field, got, most in [("bev.height", b["height"], 8192), ("bev.width", b["width"], 8192),
+                             ("bev.height × bev.width", b["height"] * b["width"], 1 << 22),
+                             ("waypoints", cfg["waypoints"], 1024), ("unet.kernel_size", u["kernel_size"], 31),
+                             *[("(a channel width)", w, 4096) for w in [e["stem_channels"], e["conv7_channels"],
+                               u["step_embed_dim"], u["n_groups"], *e["lateral"], *e["mlp"], *u["down_dims"],
+                               *[4 * s["planes"] for s in e["stages"]]]],
+                             *[("(a layer count)", n, 64) for n in [len(e["stages"]), e["header_convs"], len(e["mlp"]),
+                               len(u["down_dims"]), *[s["blocks"] for s in e["stages"]]]]]:
+        if got > most:
+            bad(field, f"at most {most}, got {got} (config::limits)")
     if b["height"] == 0 or b["width"] == 0:
         bad("bev.height/width", "positive sizes")
     finite = lambda v: isinstance(v, (int, float)) and math.isfinite(v)
@@ -171,6 +182,12 @@ def validate_config(cfg: dict) -> None:
         lo, hi = b[field]
         if not (finite(lo) and finite(hi) and lo < hi):
             bad(f"bev.{field}", "[min, max] in metres with min < max")
+    for field, (lo, hi), cells, axis in [("bev.width", b["x_range"], b["width"], "x_range"),
+                                         ("bev.height", b["y_range"], b["height"], "y_range")]:
+        fit = (hi - lo) / b["resolution"]
+        if abs(fit - cells) > 1e-6 * max(fit, 1.0):
+            bad(field, f"bev.{axis} / bev.resolution = ({hi} - {lo}) / {b['resolution']} = {fit} pixels, got {cells} "
+                       "(the raster must cover its extent at its resolution)")
     if not (finite(b["density_saturation"]) and b["density_saturation"] > 1):
         bad("bev.density_saturation", "a point count > 1 (the density channel is ln(n + 1) / ln(saturation))")
     longest = max(b["height"], b["width"]) * b["resolution"]

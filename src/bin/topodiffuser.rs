@@ -316,10 +316,11 @@ struct DemoArgs {
 struct BevArgs {
     #[command(flatten)]
     scene: SceneArgs,
-    /// Grid of this preset (paper or compact)...
-    #[arg(long, default_value = "compact", conflicts_with = "weights")]
-    preset: String,
-    /// ...or the grid of this weights file's config.
+    /// Grid of this preset (paper or compact; default compact), or with --weights the preset of
+    /// a weights file without config metadata.
+    #[arg(long)]
+    preset: Option<String>,
+    /// The grid of this weights file's config.
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Output raster (safetensors, tensor `bev`).
@@ -378,6 +379,7 @@ fn load_scene(a: &SceneArgs, cfg: &ModelConfig) -> Result<(scene::Scene, topodif
             let scene = scene::Scene::load(s, h, r)?;
             // The library names the polyline; the error names the file it came from.
             let raster = scene.rasterize_checked(&cfg.bev).map_err(|e| match e {
+                Error::Arg { name: "scan", what } => Error::input(s, what),
                 Error::Arg { name: "route", what } => Error::input(r, what),
                 Error::Arg { name: "history", what } => Error::input(h, what),
                 other => other,
@@ -516,11 +518,7 @@ fn demo(a: DemoArgs) -> Result<()> {
 /// Refuses weights whose raster settings (`config.bev`) are not the dataset's: its rasters were
 /// made with those.
 fn same_grid(weights: &Path, cfg: &ModelConfig, data: &Path, data_cfg: &ModelConfig) -> Result<()> {
-    let (ours, theirs) = (serde_json::to_value(&cfg.bev).expect("json"), serde_json::to_value(&data_cfg.bev).expect("json"));
-    let differ: Vec<String> = (ours.as_object().expect("a struct").iter())
-        .filter(|(field, v)| theirs.get(field.as_str()) != Some(*v))
-        .map(|(field, v)| format!("{field} {v} vs {}", theirs[field.as_str()]))
-        .collect();
+    let differ = scene::bev_fields_differing(&cfg.bev, &data_cfg.bev);
     if !differ.is_empty() {
         return Err(Error::input(
             weights,
@@ -538,8 +536,8 @@ fn same_grid(weights: &Path, cfg: &ModelConfig, data: &Path, data_cfg: &ModelCon
 
 fn bev(a: BevArgs) -> Result<()> {
     let cfg = match &a.weights {
-        Some(w) => config_of(w, None)?,
-        None => ModelConfig::preset(&a.preset)?,
+        Some(w) => config_of(w, a.preset.as_deref())?,
+        None => ModelConfig::preset(a.preset.as_deref().unwrap_or("compact"))?,
     };
     let (_, raster) = load_scene(&a.scene, &cfg)?;
     let meta = HashMap::from([("format".to_string(), "topodiffuser-bev/1".to_string()), ("config".to_string(), cfg.to_json())]);

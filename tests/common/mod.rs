@@ -102,7 +102,7 @@ impl Golden {
         let want = self.tensor("traj");
         let got: Vec<f64> = p.trajectories.iter().flatten().flatten().copied().collect();
         assert_eq!(got.len(), want.len(), "{ctx} traj length");
-        let err = got.iter().zip(&want).map(|(a, b)| (a - *b as f64).abs()).fold(0f64, f64::max);
+        let err = worst(got.iter().zip(&want).map(|(a, b)| (a - *b as f64).abs()));
         assert!(err <= TRAJ_M, "{ctx} traj: max error {err:.2e} m > {TRAJ_M:.0e} m");
     }
 }
@@ -114,7 +114,8 @@ pub fn assert_close(a: &[f32], b: &[f32], what: &str) {
     let (mut worst, mut at) = (0f32, 0);
     for (i, (x, y)) in a.iter().zip(b).enumerate() {
         let ratio = (x - y).abs() / y.abs().max(rms).max(f32::MIN_POSITIVE);
-        if ratio > worst {
+        // NaN counts as the worst (`>` alone would pass over it).
+        if ratio.is_nan() || ratio > worst {
             (worst, at) = (ratio, i);
         }
     }
@@ -181,5 +182,11 @@ impl TrainedParity {
 /// The largest |predicted − wanted| over all waypoint coordinates, metres.
 pub fn trajectory_error(p: &Prediction, want: &[f32]) -> f64 {
     let got = p.trajectories.iter().flatten().flatten();
-    got.zip(want).map(|(g, w)| (g - *w as f64).abs()).fold(0f64, f64::max)
+    worst(got.zip(want).map(|(g, w)| (g - *w as f64).abs()))
+}
+
+/// The largest of `errors`, NaN if any is NaN: `f64::max` would pass over a NaN, so an output
+/// gone NaN would pass a tolerance.
+pub fn worst(errors: impl IntoIterator<Item = f64>) -> f64 {
+    errors.into_iter().fold(0.0, |m, e| if e.is_nan() || e > m { e } else { m })
 }
