@@ -31,7 +31,14 @@ fn line_after<'a>(stdout: &'a str, prefix: &str) -> &'a str {
 fn the_adapter_ranked_first_is_the_one_the_gpu_backend_opens() {
     let Some(ctx) = test_context() else { return };
     // The tests open their adapter with no name filter (`AdapterPolicy::Any`), as `--backend gpu`.
-    if std::env::var(ADAPTER_ENV).is_ok_and(|v| !v.trim().is_empty()) {
+    if let Some(name) = std::env::var(ADAPTER_ENV).ok().filter(|v| !v.trim().is_empty()) {
+        // With a name filter `adapters` ranks every adapter but opens the named one, so the
+        // check below does not apply: said aloud, and refused where a skip is not allowed.
+        assert!(
+            std::env::var_os(topodiffuser::gpu::REQUIRE_GPU_ENV).is_none(),
+            "{ADAPTER_ENV}={name} is set: this test checks the unfiltered choice; unset it"
+        );
+        eprintln!("SKIPPED: {ADAPTER_ENV}={name} is set; the adapter ranked first is checked without a filter");
         return;
     }
     let stdout = adapters(None);

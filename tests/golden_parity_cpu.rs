@@ -14,7 +14,9 @@ fn run(name: &str) {
     let bev = g.bev();
     for encoder_convs in [ConvAlgorithm::Winograd, ConvAlgorithm::Direct] {
         let mut p = g.predictor_with(BackendChoice::Cpu, CpuOptions { encoder_convs, ..Default::default() });
-        assert_eq!(p.backend_name().contains("direct encoder convs"), encoder_convs == ConvAlgorithm::Direct, "{}", p.backend_name());
+        // Without AVX-512 both run the portable path, and the name says nothing of the encoder.
+        let direct = encoder_convs == ConvAlgorithm::Direct && topodiffuser::ops::conv2d::has_packed_kernels();
+        assert_eq!(p.backend_name().contains("direct encoder convs"), direct, "{}", p.backend_name());
         let supplied = p.predict(&bev, &g.options(g.supplied_noise())).unwrap();
         g.check(&supplied, &format!("{encoder_convs} encoder convs, supplied noise"));
         // The fixture's noise was drawn with the documented Philox stream, so the seeded path agrees.

@@ -27,7 +27,7 @@ fn max_traj_diff(a: &Prediction, b: &Prediction) -> f64 {
     let fa: Vec<f64> = a.trajectories.iter().flatten().flatten().copied().collect();
     let fb: Vec<f64> = b.trajectories.iter().flatten().flatten().copied().collect();
     assert_eq!(fa.len(), fb.len());
-    fa.iter().zip(&fb).map(|(x, y)| (x - y).abs()).fold(0f64, f64::max)
+    common::worst(fa.iter().zip(&fb).map(|(x, y)| (x - y).abs()))
 }
 
 fn golden(name: &str) {
@@ -173,7 +173,7 @@ fn compact_with_the_wide_conv1d_shape_agrees_with_cpu_and_the_narrow_shape() {
     let got = run(&mut GpuBackend::with_conv1d_shape(ctx.clone(), &plan, 5, wide).unwrap());
     let narrow = run(&mut GpuBackend::with_conv1d_shape(ctx.clone(), &plan, 5, Conv1dShape::Narrow).unwrap());
     let cpu = run(&mut CpuBackend::new(&plan, 5));
-    let diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs() as f64).fold(0f64, f64::max);
+    let diff = |a: &[f32], b: &[f32]| common::worst(a.iter().zip(b).map(|(x, y)| (x - y).abs() as f64));
     let (d_cpu, d_narrow) = (diff(&got, &cpu), diff(&got, &narrow));
     assert!(d_cpu <= CPU_TRAJ_M, "{wide:?}: gpu vs cpu trajectories differ by {d_cpu:.2e} m");
     assert!(d_narrow <= CPU_TRAJ_M, "{wide:?} vs Narrow: trajectories differ by {d_narrow:.2e} m");

@@ -5,7 +5,8 @@
 //! Tolerances (stated per test): convolutions and linear maps |gpu − cpu| ≤ 2e-5 · max(|cpu|,
 //! rms(cpu)) element-wise (f32 accumulation in a different order over ≤ 3456 terms);
 //! GroupNorm + Mish + FiLM 5e-5 (normalisation amplifies the rounding of the pre-norm sums);
-//! DDPM update and decoding 2e-6 absolute; Philox words and uniforms bit-exact; normals within
+//! DDPM update 2e-6 absolute and decoding 1.6e-5 (the sum of 8 updated deltas, metres); Philox
+//! words and uniforms bit-exact; normals within
 //! 4 f32 ulp of |x| ≤ 6 (2e-6 absolute).
 //!
 //! Without an adapter every test prints a loud SKIPPED banner; with TOPODIFFUSER_REQUIRE_GPU=1
@@ -212,7 +213,8 @@ fn conv_t2d_case(
     let xv = init_normals(1, &format!("x{tag}"), cin * h * w);
     let av = init_normals(4, &format!("a{tag}"), cout * oh * ow);
     let plan = m.plan(vec![Op::ConvTranspose2d(op.clone())], vec![], vec![], None, 8);
-    let mut want = vec![0f32; cout * oh * ow];
+    // NaN where the CPU kernel must write (it adds its scatter to what it starts the output at).
+    let mut want = vec![f32::NAN; cout * oh * ow];
     let mut scratch = vec![0f32; conv_transpose::scratch_len_2d(&op)];
     let p = |id: usize| plan.params[id].data.as_slice();
     conv_transpose::conv_transpose2d(&op, &xv, p(wt), p(b), with_add.then_some(av.as_slice()), &mut want, &mut scratch, 1);
@@ -477,9 +479,10 @@ fn sampler_plan(t: usize) -> (Plan, BufId, BufId, BufId) {
 
 const DDPM_ABS: f32 = 2e-6;
 
+/// The largest |a − b|, NaN if any difference is NaN (which `f32::max` would pass over).
 fn max_abs(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, |m, d| if d.is_nan() || d > m { d } else { m })
 }
 
 #[test]

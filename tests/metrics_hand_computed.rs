@@ -10,7 +10,8 @@
 //! heading backwards, a standing car (all-zero ground truth) and one with millimetre jitter;
 //! predictions with noise large enough to be non-monotonic; K = 1..5; upstream hits that the
 //! paper definition does not count. The same comparison passed on 3,000 random scenes when
-//! these were generated (see docs/METRICS.md).
+//! these were generated (see docs/METRICS.md); `train/metrics_reference.py` recomputes these six
+//! with numpy and scipy and checks every bit pattern.
 
 use topodiffuser::metrics::{hausdorff, scene_metrics, upstream_lateral, MetricOptions, MetricVariant, MetricsAccumulator};
 

@@ -143,14 +143,16 @@ fn the_same_seed_gives_the_same_bytes_on_any_thread_count() {
     assert_eq!(w1.prims, w2.prims);
     let sensor = Hdl64e::kitti();
     let fs = frame_seed(42, 100);
+    // Three threads (the work split three ways, whatever the machine's cores) against one.
+    let three = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
     let t0 = std::time::Instant::now();
-    let a = to_kitti_bytes(&sensor.scan(&w1, &path[100], fs));
+    let a = three.install(|| to_kitti_bytes(&sensor.scan(&w1, &path[100], fs)));
     let dt = t0.elapsed();
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     let b = one.install(|| to_kitti_bytes(&sensor.scan(&w2, &path[100], fs)));
     assert_eq!(a, b);
     let pts = sensor.scan(&w1, &path[100], fs);
-    println!("scan: {} points in {:.1} ms ({} threads)", pts.len(), dt.as_secs_f64() * 1e3, rayon::current_num_threads());
+    println!("scan: {} points in {:.1} ms (3 threads)", pts.len(), dt.as_secs_f64() * 1e3);
     assert!(pts.len() > 50_000, "{} points", pts.len());
 
     // A different frame seed changes the noise, a different world seed the world.

@@ -67,7 +67,8 @@ fn shipped_mtp_baseline_matches_pytorch_on_test_scenes() {
             for (rank, (m, want_p)) in ranked_modes(&t("mtp_logits")).into_iter().enumerate() {
                 assert!((probs[rank] - want_p).abs() <= 1e-5, "{what} scene {i} mode {m}: p {} vs {want_p}", probs[rank]);
                 let got: Vec<f64> = out.trajectories[rank].iter().flatten().copied().collect();
-                let err = got.iter().zip(&traj[m * per..][..per]).map(|(a, b)| (a - *b as f64).abs()).fold(0f64, f64::max);
+                let err = got.iter().zip(&traj[m * per..][..per]).map(|(a, b)| (a - *b as f64).abs());
+                let err = common::worst(err);
                 assert!(err <= TRAJ_M, "{what} scene {i} mode {m}: trajectory error {err:.2e} m");
             }
         }

@@ -812,7 +812,8 @@ mod tests {
 
     /// The GEMM kernels this CPU runs.
     fn kernels() -> impl Iterator<Item = Kernel> {
-        [Kernel::Portable, Kernel::Avx512].into_iter().filter(|&k| k == Kernel::Portable || skinny_gemm::available())
+        let avx512 = crate::ops::avx512_testable("the 1-D convolutions' AVX-512 kernel is");
+        [Kernel::Portable, Kernel::Avx512].into_iter().filter(move |&k| k == Kernel::Portable || avx512)
     }
 
     /// Whether float `i` of a `layout` buffer is one of the activation's (not a zero row).

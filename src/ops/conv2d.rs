@@ -259,22 +259,20 @@ mod tests {
         let want = reference(&op, &x, &wt, &b, r.as_deref());
         // Both algorithms (the same direct kernel twice where Winograd does not take the op).
         let mut paths = vec![("im2col + gemm".to_string(), None)];
-        if conv2d_direct::available() {
+        if crate::ops::avx512_testable("the direct and Winograd conv2d paths are") {
             for algorithm in [ConvAlgorithm::Winograd, ConvAlgorithm::Direct] {
                 let packed = pack(&op, &wt, algorithm);
                 let expect = if conv2d_winograd::eligible(&op) { algorithm } else { ConvAlgorithm::Direct };
                 assert_eq!(packed.as_ref().map(|p| p.algorithm), Some(expect), "k{k} s{stride}: packed for the wrong kernel");
                 paths.push((expect.to_string(), packed));
             }
-        } else {
-            eprintln!("no AVX-512F: the direct and Winograd conv2d paths are not tested on this CPU");
         }
         for (path, packed) in paths {
             for threads in [1, 2] {
                 let mut y = vec![f32::NAN; cout * oh * ow];
                 let mut s = vec![0f32; scratch_len(&op, threads)];
                 conv2d(&op, &x, &wt, packed.as_ref(), &b, r.as_deref(), &mut y, &mut s, threads);
-                let max_err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                let max_err = crate::ops::worst(y.iter().zip(&want).map(|(a, b)| (a - b).abs() as f64)) as f32;
                 // f32 accumulation against an f64 reference over ≤ 9·cin terms of unit size;
                 // Winograd's transforms add their own rounding (`conv2d_winograd::tolerance`).
                 let tol = if path == "winograd" { conv2d_winograd::tolerance(cin) } else { 1e-4 };

@@ -419,7 +419,7 @@ mod tests {
             let mut y = vec![f32::NAN; cout * h * w];
             let mut s = vec![f32::NAN; scratch_len(&op, threads)];
             conv2d(&op, &x, &packed, &b, r.as_deref(), &mut y, &mut s, threads);
-            let max_err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let max_err = crate::ops::worst(y.iter().zip(&want).map(|(a, b)| (a - b).abs() as f64)) as f32;
             let tol = tolerance(cin);
             assert!(max_err < tol, "{cin}->{cout} {h}x{w} {act:?} res {with_res} threads {threads}: max err {max_err} (tolerance {tol})");
         }
@@ -427,8 +427,7 @@ mod tests {
 
     #[test]
     fn winograd_matches_direct_reference_on_odd_shapes() {
-        if !conv2d_direct::available() {
-            eprintln!("no AVX-512F: the Winograd path is not tested on this CPU");
+        if !crate::ops::avx512_testable("the Winograd path is") {
             return;
         }
         // Sizes that are not multiples of 4 (tiles partly off the grid), rows of tiles that

@@ -39,7 +39,12 @@ pub fn conv_transpose2d(
     };
     let pairs = op.k == 3 && s == 2 && op.pad == 1 && super::skinny_gemm::available();
     y[..op.cout * plane].par_chunks_mut(plane).enumerate().for_each(|(co, out)| {
-        act::bias_act(Act::None, out, add.map(|a| &a[co * plane..][..plane]), b[co], None);
+        // The scatter adds into `out`: it starts as the bias, plus the lateral map if there is one
+        // (never what the buffer held before).
+        match add {
+            Some(a) => act::bias_act(Act::None, out, Some(&a[co * plane..][..plane]), b[co], None),
+            None => out.fill(b[co]),
+        }
         if pairs {
             let taps: [&[f32]; 9] = std::array::from_fn(|t| &col[(co * 9 + t) * hw..][..hw]);
             for ky in 0..3 {
@@ -157,7 +162,7 @@ mod tests {
             let mut y = vec![f32::NAN; cout * oh * ow];
             let mut s = vec![0f32; scratch_len_2d(&op)];
             conv_transpose2d(&op, &x, &wt, &b, None, &mut y, &mut s, 2);
-            let err = y.iter().zip(&want).map(|(a, b)| (*a as f64 - b).abs()).fold(0f64, f64::max);
+            let err = crate::ops::worst(y.iter().zip(&want).map(|(a, b)| (*a as f64 - b).abs()));
             assert!(err < 1e-5, "{h}×{w} → {oh}×{ow} k{k}: max error {err}");
         }
     }

@@ -799,7 +799,8 @@ mod tests {
     use super::*;
 
     fn kernels() -> impl Iterator<Item = Kernel> {
-        [Kernel::Portable, Kernel::Avx512].into_iter().filter(|&k| k == Kernel::Portable || available())
+        let avx512 = crate::ops::avx512_testable("the skinny GEMM's AVX-512 kernel is");
+        [Kernel::Portable, Kernel::Avx512].into_iter().filter(move |&k| k == Kernel::Portable || avx512)
     }
 
     /// Skipped parts of the runs are never read (they hold NaN here) and the sum over the valid
