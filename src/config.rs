@@ -178,8 +178,9 @@ pub struct ModelConfig {
 /// Upper bounds on a config's sizes, checked by [`ModelConfig::validate`]: far beyond any
 /// TopoDiffuser network (the paper's sizes are in the comments), and small enough that the
 /// products the model builder and the executors form from them (a feature map's floats, a
-/// weight's, K rows of a buffer) stay far inside `usize`, so that a corrupt or hostile config is
-/// refused by name instead of wrapping around or asking for terabytes.
+/// weight's, K rows of a buffer) stay far inside `usize`, and that no encoder feature map
+/// exceeds [`limits::MAP_FLOATS`]: a corrupt or hostile config is refused by name instead of
+/// wrapping around or aborting on an allocation of tens of gigabytes.
 pub mod limits {
     /// Rows or columns of the BEV raster (paper: 300 × 400).
     pub const BEV_SIDE: usize = 8192;
@@ -196,6 +197,9 @@ pub mod limits {
     pub const KERNEL: usize = 31;
     /// Modes of the MTP baseline (the shipped one: 5).
     pub const MODES: usize = 1024;
+    /// Floats of one encoder feature map, pixels × channels at its level, 1 GiB (paper: the
+    /// stem's 300 × 400 × 32 = 3.84 M).
+    pub const MAP_FLOATS: usize = 1 << 28;
 }
 
 /// Spatial size after a stride-2, pad-1, kernel-3 (or 1x1 stride-2) convolution: rounds up.
@@ -476,6 +480,22 @@ impl ModelConfig {
         }
         if let Some(m) = self.mtp.as_ref().filter(|m| m.modes > limits::MODES) {
             return over("mtp.modes", m.modes, limits::MODES);
+        }
+        // Each backbone level's map (the stem's, then each stage's 4 × planes), and the lateral
+        // and header maps at the largest level they reach (c3's): every size is bounded above,
+        // so these products cannot overflow.
+        if e.stages.len() == 4 {
+            let lv = self.level_sizes();
+            let lateral = e.lateral.iter().copied().max().unwrap_or(0);
+            let maps = [("encoder.stem_channels", lv[0], e.stem_channels), ("encoder.lateral", lv[2], lateral)]
+                .into_iter()
+                .chain(e.stages.iter().zip(&lv[1..]).map(|(s, &hw)| ("encoder.stages[].planes", hw, 4 * s.planes)));
+            for (field, (h, w), c) in maps {
+                if h * w * c > limits::MAP_FLOATS {
+                    let what = format!("a feature map of at most {} floats, got {h} × {w} × {c} (config::limits)", limits::MAP_FLOATS);
+                    return Err(Error::Config(format!("config field `{field}` at a {}×{} grid: expected {what}", b.height, b.width)));
+                }
+            }
         }
         Ok(())
     }

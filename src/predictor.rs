@@ -289,13 +289,10 @@ impl Predictor {
 
     /// Refuses, before any work, what [`Predictor::predict`] would refuse of these K and steps:
     /// K outside `1..=` the samples this predictor was built for (the MTP baseline: its modes),
-    /// or a step count the schedule does not allow.
+    /// or a step count the schedule does not allow (the MTP baseline's included).
     pub fn check(&self, samples: usize, steps: usize) -> Result<()> {
         self.check_rows(samples)?;
-        if !self.is_mtp() {
-            self.schedule.coefs(steps)?;
-        }
-        Ok(())
+        self.schedule.check_steps(steps)
     }
 
     /// Refuses a K outside `1..=` the samples this predictor was built for (the MTP baseline:
@@ -338,7 +335,7 @@ impl Predictor {
         if let Some(m) = &self.plan.mtp {
             // Nothing is sampled, but a request the diffusion model would refuse is refused
             // here too, rather than silently ignored.
-            self.schedule.timesteps(opts.steps)?;
+            self.schedule.check_steps(opts.steps)?;
             if matches!(opts.noise, Noise::Supplied { .. }) {
                 return Err(Error::arg("noise", "the MTP baseline samples nothing: supplied noise does not apply (pass a seed)"));
             }

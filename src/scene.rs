@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use crate::bev::{self, Bev, RasterScratch};
-use crate::config::{BevConfig, ModelConfig};
+use crate::config::BevConfig;
 use crate::error::{Error, Result};
 use crate::kitti;
 use crate::weights::TensorFile;
@@ -122,7 +122,13 @@ fn short_route(route: &[[f64; 2]]) -> Option<String> {
 pub fn read_bev_file(path: &Path, cfg: &BevConfig) -> Result<Vec<f32>> {
     let file = TensorFile::open(path)?;
     if let Some(json) = file.metadata.get(crate::weights::META_CONFIG) {
-        let theirs = ModelConfig::from_json(json).map_err(|e| Error::input(path, format!("metadata `config`: {}", e.into_detail())))?.bev;
+        // Only the grid matters here: the rest of the config that wrote the raster may be another
+        // model's, or another version's.
+        let grid = serde_json::from_str::<serde_json::Value>(json).ok().and_then(|c| c.get("bev").cloned());
+        let theirs: BevConfig = grid
+            .ok_or_else(|| "expected JSON with a `bev` object".to_string())
+            .and_then(|g| serde_json::from_value(g).map_err(|e| e.to_string()))
+            .map_err(|e| Error::input(path, format!("metadata `config`, field `bev`: {e}")))?;
         let differ = bev_fields_differing(cfg, &theirs);
         if !differ.is_empty() {
             return Err(Error::input(path, format!("the raster's grid differs from the model's: {}", differ.join(", "))));

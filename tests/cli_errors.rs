@@ -372,6 +372,10 @@ fn with_config(name: &str, pointer: &str, value: serde_json::Value) -> PathBuf {
 #[test]
 fn config_metadata_out_of_range_is_refused_before_it_runs() {
     use serde_json::json;
+    // Every size within its own limit, but the stem's map at 2048 × 2048 × 128 is 2 GiB.
+    let mut big = topodiffuser::ModelConfig::compact();
+    (big.bev.height, big.bev.width, big.bev.resolution, big.bev.y_range) = (2048, 2048, 0.03125, [-16.0, 48.0]);
+    big.encoder.stem_channels = 128;
     let schedule_with = |extra: (&str, serde_json::Value)| {
         let mut s = json!({"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2", "clip_sample_range": 1.0});
         s[extra.0] = extra.1;
@@ -386,6 +390,7 @@ fn config_metadata_out_of_range_is_refused_before_it_runs() {
         ("tall.safetensors", "/bev/height", json!(1u64 << 33), &["bev.height", "at most 8192", "8589934592"]),
         ("long_future.safetensors", "/waypoints", json!(1u64 << 30), &["waypoints", "at most 1024"]),
         ("wide_stem.safetensors", "/encoder/stem_channels", json!(1u64 << 40), &["encoder.stem_channels", "at most 4096"]),
+        ("big_maps.safetensors", "", serde_json::to_value(&big).unwrap(), &["encoder.stem_channels", "feature map", "2048 × 2048 × 128"]),
         // A grid that does not cover its extent at its resolution (compact: 200 columns of 0.32 m).
         ("fine_grid.safetensors", "/bev/resolution", json!(0.16), &["bev.width", "400", "got 200"]),
         ("wide_x.safetensors", "/bev/x_range", json!([-100.0, 100.0]), &["bev.width", "bev.x_range", "625"]),

@@ -73,7 +73,10 @@ fn check(backend: BackendChoice) {
     for steps in [0, 101] {
         let r = p.predict(&bev, &PredictOptions { samples: 1, steps, noise: Noise::Seeded(0) });
         assert!(matches!(r, Err(Error::Arg { name: "steps", .. })), "{what}, {steps} steps: {r:?}");
+        // `check`, which eval and demo run before any work, refuses what predict refuses.
+        assert!(matches!(p.check(1, steps), Err(Error::Arg { name: "steps", .. })), "{what}: check passed {steps} steps");
     }
+    p.check(1, 10).unwrap();
     let t = p.config().waypoints;
     let noise = Noise::Supplied { samples: 1, steps: 10, waypoints: t, x_t: vec![0.0; t * 2], z: vec![0.0; 10 * t * 2] };
     let r = p.predict(&bev, &PredictOptions { samples: 1, steps: 10, noise });

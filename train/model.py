@@ -162,17 +162,49 @@ def validate_config(cfg: dict) -> None:
             *[s["planes"] for s in e["stages"]], *[s["blocks"] for s in e["stages"]]]
     if any(not isinstance(v, int) or isinstance(v, bool) or v < 0 for v in ints):
         bad("(integer field)", "non-negative integers (serde reads usize)")
+    # serde's deny_unknown_fields: a key the config does not have (a typo) is refused by name.
+    known = {
+        "": {"name", "bev", "encoder", "unet", "waypoints", "schedule", "traj_norm", "modalities", "mtp"},
+        "bev": {"height", "width", "resolution", "x_range", "y_range", "z_range", "density_saturation", "line_width_m"},
+        "encoder": {"in_channels", "stem_channels", "stages", "lateral", "header_convs", "conv7_channels", "mlp"},
+        "unet": {"input_dim", "down_dims", "kernel_size", "n_groups", "step_embed_dim"},
+        "schedule": {"num_train_timesteps", "beta_schedule", "clip_sample_range"},
+        "traj_norm": {"min", "max"},
+        "mtp": {"modes", "hidden"},
+    }
+    for sect, keys in known.items():
+        d = cfg.get(sect) if sect else cfg
+        for k in sorted(set(d or {}) - keys):
+            bad(f"{sect}.{k}" if sect else k, "one of the config's fields, got an unknown one")
+    for i, s in enumerate(e["stages"]):
+        for k in sorted(set(s) - {"planes", "blocks"}):
+            bad(f"encoder.stages[{i}].{k}", "one of the config's fields, got an unknown one")
     # config::limits in src/config.rs, the sizes a config may name.
+    mtp = cfg.get("mtp") or {}
     for field, got, most in [("bev.height", b["height"], 8192), ("bev.width", b["width"], 8192),
                              ("bev.height × bev.width", b["height"] * b["width"], 1 << 22),
                              ("waypoints", cfg["waypoints"], 1024), ("unet.kernel_size", u["kernel_size"], 31),
-                             *[("(a channel width)", w, 4096) for w in [e["stem_channels"], e["conv7_channels"],
-                               u["step_embed_dim"], u["n_groups"], *e["lateral"], *e["mlp"], *u["down_dims"],
-                               *[4 * s["planes"] for s in e["stages"]]]],
-                             *[("(a layer count)", n, 64) for n in [len(e["stages"]), e["header_convs"], len(e["mlp"]),
-                               len(u["down_dims"]), *[s["blocks"] for s in e["stages"]]]]]:
+                             ("encoder.stem_channels", e["stem_channels"], 4096),
+                             ("encoder.conv7_channels", e["conv7_channels"], 4096),
+                             ("unet.step_embed_dim", u["step_embed_dim"], 4096), ("unet.n_groups", u["n_groups"], 4096),
+                             *[(f"encoder.lateral[{i}]", w, 4096) for i, w in enumerate(e["lateral"])],
+                             *[(f"encoder.mlp[{i}]", w, 4096) for i, w in enumerate(e["mlp"])],
+                             *[(f"unet.down_dims[{i}]", w, 4096) for i, w in enumerate(u["down_dims"])],
+                             *[(f"encoder.stages[{i}].planes × 4", 4 * s["planes"], 4096) for i, s in enumerate(e["stages"])],
+                             *[(f"encoder.stages[{i}].blocks", s["blocks"], 64) for i, s in enumerate(e["stages"])],
+                             ("encoder.stages (stages)", len(e["stages"]), 64), ("encoder.header_convs", e["header_convs"], 64),
+                             ("encoder.mlp (layers)", len(e["mlp"]), 64), ("unet.down_dims (levels)", len(u["down_dims"]), 64),
+                             ("mtp.hidden", mtp.get("hidden", 0), 4096), ("mtp.modes", mtp.get("modes", 0), 1024)]:
         if got > most:
             bad(field, f"at most {most}, got {got} (config::limits)")
+    if len(e["stages"]) == 4:
+        lv = level_sizes(cfg)
+        maps = [("encoder.stem_channels", lv[0], e["stem_channels"]), ("encoder.lateral", lv[2], max(e["lateral"]))]
+        maps += [("encoder.stages[].planes", hw, 4 * s["planes"]) for s, hw in zip(e["stages"], lv[1:])]
+        for field, (h, w), c in maps:
+            if h * w * c > 1 << 28:
+                raise ValueError(f"config field `{field}` at a {b['height']}×{b['width']} grid: expected a feature map of at "
+                                 f"most {1 << 28} floats, got {h} × {w} × {c} (config::limits)")
     if b["height"] == 0 or b["width"] == 0:
         bad("bev.height/width", "positive sizes")
     finite = lambda v: isinstance(v, (int, float)) and math.isfinite(v)

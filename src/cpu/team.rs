@@ -315,7 +315,8 @@ impl Drop for PoisonOnPanic<'_> {
     }
 }
 
-/// One member of a two-thread team that runs all N denoising steps on all rows together. The
+/// One member of a two-thread team that runs the denoising steps on all rows together, until
+/// `handover` hands the rest to the row split (it returns the steps it ran). The
 /// convolutions [`shares_of`] shares by channels (the U-Net's 128- and 256-channel levels)
 /// split their output channels between the two ([`conv1d::channel_split`]), so each core streams
 /// half of their weights per step instead of all of them (the row split's cost at small K, where

@@ -56,13 +56,19 @@ impl Schedule {
         self.alphas_cumprod.len()
     }
 
-    /// `leading` spacing with `steps_offset = 0`: `t_j = (N − 1 − j) · (T / N)`.
-    pub fn timesteps(&self, steps: usize) -> Result<Vec<usize>> {
+    /// Refuses a step count the schedule does not allow: `1..=` its training steps.
+    pub fn check_steps(&self, steps: usize) -> Result<()> {
         let n_train = self.num_train_timesteps();
         if steps == 0 || steps > n_train {
             return Err(Error::arg("steps", format!("expected 1..={n_train}, got {steps}")));
         }
-        let ratio = n_train / steps;
+        Ok(())
+    }
+
+    /// `leading` spacing with `steps_offset = 0`: `t_j = (N − 1 − j) · (T / N)`.
+    pub fn timesteps(&self, steps: usize) -> Result<Vec<usize>> {
+        self.check_steps(steps)?;
+        let ratio = self.num_train_timesteps() / steps;
         Ok((0..steps).rev().map(|j| j * ratio).collect())
     }
 
