@@ -224,8 +224,9 @@ impl DatasetReader {
     }
 
     /// The records of sequence `seq`, refusing one whose future has another count of waypoints
-    /// than the config's, whose route has fewer than 2 points, or with a non-finite coordinate:
-    /// the error names the file, the line and the record's id.
+    /// than the config's or whose route has fewer than 2 points: the error names the file, the
+    /// line and the record's id. (A non-finite coordinate cannot be read: JSON has no NaN, and
+    /// serde_json refuses a number out of f64's range.)
     pub fn records(&self, seq: &str) -> Result<Vec<SampleRecord>> {
         let path = self.root.join(seq).join("samples.jsonl");
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
@@ -242,11 +243,6 @@ impl DatasetReader {
                 }
                 if r.route.len() < 2 {
                     return Err(bad(format!("field `route`: expected at least 2 points, got {}", r.route.len())));
-                }
-                for (field, line) in [("history", &r.history), ("future", &r.future), ("route", &r.route)] {
-                    if let Some(j) = line.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-                        return Err(bad(format!("field `{field}`: point {j} is not finite")));
-                    }
                 }
                 Ok(r)
             })
