@@ -212,7 +212,7 @@ pub struct DatasetReader {
 impl DatasetReader {
     pub fn open(root: &Path) -> Result<Self> {
         let path = root.join("meta.json");
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let text = crate::input_file::read_text(&path)?;
         let meta: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::input(&path, format!("not JSON: {e}")))?;
         if meta["format"] != FORMAT {
             return Err(Error::input(&path, format!("field `format`: expected \"{FORMAT}\"")));
@@ -220,7 +220,23 @@ impl DatasetReader {
         let config = ModelConfig::from_json(&meta["config"].to_string())
             .map_err(|e| Error::input(&path, format!("field `config`: {}", e.into_detail())))?;
         let counts = meta["counts"].as_object().ok_or_else(|| Error::input(&path, "field `counts`: expected an object"))?;
+        // The writer names sequences by their KITTI number; a key that is not one would name a
+        // directory outside the dataset (`..`) and key no scene's noise.
+        if let Some(key) = counts.keys().find(|k| k.parse::<u32>().is_err()) {
+            return Err(Error::input(&path, format!("field `counts`: key `{key}`: expected a KITTI sequence number such as \"08\"")));
+        }
         Ok(DatasetReader { root: root.to_path_buf(), config, sequences: counts.keys().cloned().collect() })
+    }
+
+    /// `seq`'s KITTI number, refusing a sequence the dataset does not list.
+    pub fn sequence_number(&self, seq: &str) -> Result<u32> {
+        match self.sequences.iter().find(|s| *s == seq) {
+            Some(s) => s.parse().map_err(|_| Error::Internal(format!("dataset sequence `{s}` was checked to be a number"))),
+            None => Err(Error::arg(
+                "sequence",
+                format!("`{seq}` is not in the dataset at {}, which has {}", self.root.display(), self.sequences.join(", ")),
+            )),
+        }
     }
 
     /// The records of sequence `seq`, refusing one whose future has another count of waypoints
@@ -228,8 +244,9 @@ impl DatasetReader {
     /// line and the record's id. (A non-finite coordinate cannot be read: JSON has no NaN, and
     /// serde_json refuses a number out of f64's range.)
     pub fn records(&self, seq: &str) -> Result<Vec<SampleRecord>> {
+        self.sequence_number(seq)?;
         let path = self.root.join(seq).join("samples.jsonl");
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let text = crate::input_file::read_text(&path)?;
         let waypoints = self.config.waypoints;
         text.lines()
             .enumerate()

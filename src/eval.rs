@@ -79,9 +79,10 @@ fn scenes(data: &DatasetReader, seq: &str, max: Option<usize>) -> Result<Vec<Sam
     })
 }
 
-/// The noise of scene `i` of `seq`: its own Philox key, so scenes do not share noise.
-fn scene_noise(seed: u64, seq: &str, i: usize) -> Noise {
-    Noise::Seeded(mix64(seed ^ ((seq.parse::<u64>().unwrap_or(0) << 32) | i as u64)))
+/// The noise of scene `i` of sequence number `seq`: its own Philox key, so scenes do not share
+/// noise.
+fn scene_noise(seed: u64, seq: u32, i: usize) -> Noise {
+    Noise::Seeded(mix64(seed ^ ((u64::from(seq) << 32) | i as u64)))
 }
 
 fn check_grid(predictor: &Predictor, data: &DatasetReader) -> Result<()> {
@@ -121,18 +122,19 @@ pub fn check_ablation(predictor: &Predictor, grid: &[(usize, usize)]) -> Result<
 pub fn ablate(predictor: &mut Predictor, data: &DatasetReader, opts: &EvalOptions, grid: &[(usize, usize)]) -> Result<Vec<AblationRow>> {
     check_grid(predictor, data)?;
     check_ablation(predictor, grid)?;
-    let all: Vec<(String, Vec<SampleRecord>)> =
-        opts.sequences.iter().map(|s| Ok((s.clone(), scenes(data, s, opts.max_scenes)?))).collect::<Result<_>>()?;
-    let n: usize = all.iter().map(|(_, r)| r.len()).sum();
+    let all: Vec<(&str, u32, Vec<SampleRecord>)> = (opts.sequences.iter())
+        .map(|s| Ok((s.as_str(), data.sequence_number(s)?, scenes(data, s, opts.max_scenes)?)))
+        .collect::<Result<_>>()?;
+    let n: usize = all.iter().map(|(_, _, r)| r.len()).sum();
     let bar = dataset::progress_bar(opts.progress, (n * grid.len()) as u64, "ablation");
     let mut rows = Vec::new();
     for &(steps, samples) in grid {
         let mut acc = Acc::new();
         let mut times = Vec::new();
-        for (seq, records) in &all {
+        for &(seq, number, ref records) in &all {
             for (i, r) in records.iter().enumerate() {
                 let bev = data.bev(seq, r.frame)?;
-                let out = predictor.predict(&bev, &PredictOptions { samples, steps, noise: scene_noise(opts.seed, seq, i) })?;
+                let out = predictor.predict(&bev, &PredictOptions { samples, steps, noise: scene_noise(opts.seed, number, i) })?;
                 times.push(out.times.total_s);
                 acc.add(&out.trajectories, &r.future)?;
                 bar.inc(1);
@@ -189,13 +191,14 @@ pub fn evaluate(predictor: &mut Predictor, mut mtp: Option<&mut Predictor>, data
     }
     let mut rows = Vec::new();
     for seq in &opts.sequences {
+        let number = data.sequence_number(seq)?;
         let records = scenes(data, seq, opts.max_scenes)?;
         let (mut model, mut cv, mut route, mut mtp_acc) = (Acc::new(), Acc::new(), Acc::new(), Acc::new());
         let (mut times, mut mtp_times) = (Vec::new(), Vec::new());
         let bar = dataset::progress_bar(opts.progress, records.len() as u64, seq);
         for (i, r) in records.iter().enumerate() {
             let bev = data.bev(seq, r.frame)?;
-            let noise = scene_noise(opts.seed, seq, i);
+            let noise = scene_noise(opts.seed, number, i);
             let out = predictor.predict(&bev, &PredictOptions { samples: opts.samples, steps: opts.steps, noise })?;
             times.push(out.times.total_s);
             model.add(&out.trajectories, &r.future)?;

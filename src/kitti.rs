@@ -12,11 +12,12 @@ use std::path::Path;
 use nalgebra::{Matrix4, Vector3, Vector4};
 
 use crate::error::{Error, Result};
+use crate::input_file;
 
 /// Reads a KITTI velodyne scan. Errors (naming the file): unreadable, empty, a size that is not a
 /// multiple of 16 bytes, or any non-finite value (naming the point index).
 pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = input_file::read_bytes(path)?;
     if bytes.is_empty() {
         return Err(Error::input(path, "empty velodyne file: expected at least one point of 16 bytes (4 x f32 LE)"));
     }
@@ -66,12 +67,6 @@ pub fn write_velodyne(path: &Path, points: &[[f32; 4]]) -> Result<()> {
     std::fs::write(path, velodyne_bytes(points)).map_err(|e| Error::io(path, e))
 }
 
-fn read_text(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    String::from_utf8(bytes)
-        .map_err(|e| Error::input(path, format!("expected UTF-8 text, found invalid UTF-8 at byte {}", e.utf8_error().valid_up_to())))
-}
-
 /// How far a pose's rotation may be from orthonormal, max |RᵀR − I|: the published poses of
 /// sequences 00–10 (7 significant digits) are within 3e-7 of it.
 const ROTATION_TOLERANCE: f64 = 1e-4;
@@ -80,7 +75,7 @@ const ROTATION_TOLERANCE: f64 = 1e-4;
 /// floats (row-major 3x4 camera-0 pose) whose 3x3 part is a rotation. Errors name the 1-based
 /// line.
 pub fn read_poses(path: &Path) -> Result<Vec<Matrix4<f64>>> {
-    let text = read_text(path)?;
+    let text = input_file::read_text(path)?;
     let mut poses = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
@@ -122,7 +117,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<Matrix4<f64>>> {
 
 /// Reads a KITTI `times.txt`: one finite number (seconds) per non-blank line. Errors name the line.
 pub fn read_times(path: &Path) -> Result<Vec<f64>> {
-    let text = read_text(path)?;
+    let text = input_file::read_text(path)?;
     let mut times = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let t = line.trim();

@@ -20,6 +20,7 @@ pub mod dataset;
 pub mod error;
 pub mod eval;
 pub mod gpu;
+pub mod input_file;
 pub mod kitti;
 pub mod metrics;
 pub mod model;

@@ -44,13 +44,15 @@ pub struct TensorFile {
 impl TensorFile {
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bytes = crate::input_file::read_bytes(path)?;
         Self::from_bytes(path, &bytes)
     }
 
     /// Parses `bytes`; `path` only labels error messages.
     pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
-        let bad = |e: safetensors::SafeTensorError| Error::input(path, format!("not a valid safetensors file: {e}"));
+        let bad = |e: safetensors::SafeTensorError| {
+            Error::input(path, metadata_not_text(bytes).unwrap_or_else(|| format!("not a valid safetensors file: {e}")))
+        };
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(bad)?;
         let st = SafeTensors::deserialize(bytes).map_err(bad)?;
         let tensors = st
@@ -182,6 +184,26 @@ impl TensorFile {
             }
         }
     }
+}
+
+/// Why a header that safetensors refused did, when the reason is a `__metadata__` value that is
+/// not a string (a config written as a JSON object rather than as JSON text): the key, which
+/// safetensors' own error (a column number) does not name.
+fn metadata_not_text(bytes: &[u8]) -> Option<String> {
+    let len = usize::try_from(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?)).ok()?;
+    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..8usize.checked_add(len)?)?).ok()?;
+    let (key, kind) = header.get("__metadata__")?.as_object()?.iter().find_map(|(key, value)| {
+        let kind = match value {
+            serde_json::Value::String(_) => return None,
+            serde_json::Value::Null => "null",
+            serde_json::Value::Bool(_) => "a boolean",
+            serde_json::Value::Number(_) => "a number",
+            serde_json::Value::Array(_) => "an array",
+            serde_json::Value::Object(_) => "an object",
+        };
+        Some((key, kind))
+    })?;
+    Some(format!("`__metadata__` key `{key}`: expected a string (safetensors metadata maps names to strings; a config is JSON text in one), got {kind}"))
 }
 
 /// Writes f32 tensors (name, shape, data) and metadata as a safetensors file.

@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 
 /// Reads an `x,y` CSV. Errors name the file, the 1-based line and what was expected.
 pub fn read_xy_csv(path: &Path) -> Result<Vec<[f64; 2]>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::input_file::read_bytes(path)?;
     let text = std::str::from_utf8(&bytes)
         .map_err(|e| Error::input(path, format!("expected UTF-8 text with `x,y` rows, found invalid UTF-8 at byte {}", e.valid_up_to())))?;
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);

@@ -134,6 +134,15 @@ fn malformed_safetensors_header_is_refused() {
 }
 
 #[test]
+fn a_device_given_as_a_file_is_refused_before_it_is_read() {
+    // /dev/zero has no end: read whole, it would take memory until the process is killed.
+    let zero = Path::new("/dev/zero");
+    fails_naming(predict(&good(), zero, &[]), &["/dev/zero", "a device, not a file"]);
+    fails_naming(predict(&Inputs { scan: zero.to_path_buf(), ..good() }, weights(), &[]), &["/dev/zero", "a device"]);
+    fails_naming(predict(&Inputs { route: zero.to_path_buf(), ..good() }, weights(), &[]), &["/dev/zero", "a device"]);
+}
+
+#[test]
 fn weights_without_config_need_a_preset() {
     // A file with the right tensors but no metadata, like a converted upstream checkpoint.
     let bare = with_header("bare.safetensors", |h| {
@@ -437,6 +446,7 @@ fn eval_refuses_its_arguments_before_it_runs() {
         (&w, &["--steps", "0"], &["argument steps", "got 0"]),
         (&w, &["--max-scenes", "0"], &["argument max-scenes"]),
         (&w, &["--sequences", ","], &["argument sequences", "list"]),
+        (&w, &["--sequences", "08,9"], &["argument sequences", "`9` is not in the dataset", "has 08, 09, 10"]),
         (mtp.to_str().unwrap(), &["--ablate-steps", "5"], &["argument ablate-steps", "MTP"]),
         // The MTP baseline beside the model predicts 5 modes.
         (&w, &["--mtp", mtp.to_str().unwrap(), "--samples", "6"], &["argument mtp", "5 samples", "K = 6"]),

@@ -103,3 +103,22 @@ fn a_record_that_does_not_fit_the_config_is_refused_by_file_line_and_id() {
     std::fs::write(&path, &text).unwrap();
     assert_eq!(reader.records("07").unwrap().len(), 3, "the untouched file reads");
 }
+
+#[test]
+fn a_sequence_the_dataset_does_not_list_is_refused() {
+    let root = write("ds_sequences", 7);
+    let reader = DatasetReader::open(&root).unwrap();
+    assert_eq!(reader.sequence_number("10").unwrap(), 10);
+    // `7` would be read from a directory that is not there, `..` from outside the dataset.
+    for seq in ["7", "08", ".."] {
+        let msg = reader.records(seq).unwrap_err().to_string();
+        assert!(msg.starts_with(&format!("argument sequence: `{seq}` is not in the dataset")) && msg.ends_with("has 07, 10"), "{msg}");
+    }
+    // meta.json may list only KITTI sequence numbers, as the writer does.
+    let meta_path = root.join("meta.json");
+    let mut meta: serde_json::Value = serde_json::from_slice(&file_bytes(&root, "meta.json")).unwrap();
+    meta["counts"]["../07"] = serde_json::json!(3);
+    std::fs::write(&meta_path, meta.to_string()).unwrap();
+    let msg = DatasetReader::open(&root).err().expect("refused").to_string();
+    assert!(msg.contains("meta.json: field `counts`: key `../07`: expected a KITTI sequence number"), "{msg}");
+}

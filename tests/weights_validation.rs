@@ -158,3 +158,19 @@ fn input_modalities_come_from_the_metadata_key_and_are_checked() {
     let msg = f.config(None).unwrap_err().to_string();
     assert!(msg.contains("`modalities` is L") && msg.contains("LM"), "{msg}");
 }
+
+#[test]
+fn a_metadata_value_that_is_not_a_string_is_named_by_its_key() {
+    // safetensors metadata maps names to strings; a config written as a JSON object (not as JSON
+    // text) is refused by safetensors with a column number only.
+    let header = br#"{"__metadata__":{"format":"pt","config":{"preset":"paper"}},"x":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#;
+    let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+    bytes.extend_from_slice(header);
+    bytes.extend_from_slice(&[0; 4]);
+    let msg = TensorFile::from_bytes(Path::new("edited.safetensors"), &bytes).err().expect("refused").to_string();
+    assert!(msg.starts_with("edited.safetensors: `__metadata__` key `config`: expected a string"), "{msg}");
+    assert!(msg.ends_with("got an object"), "{msg}");
+    // Any other malformed header keeps safetensors' own words.
+    let msg = TensorFile::from_bytes(Path::new("edited.safetensors"), &bytes[..20]).err().expect("refused").to_string();
+    assert!(msg.starts_with("edited.safetensors: not a valid safetensors file: "), "{msg}");
+}

@@ -790,6 +790,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         max_scenes: a.max_scenes,
         progress: true,
     };
+    for seq in &opts.sequences {
+        data.sequence_number(seq).map_err(|e| as_flag(e, "sequences"))?;
+    }
     let mut mtp = a.mtp.as_deref().map(|w| Predictor::load(w, None, backend, a.sampling.samples)).transpose()?;
     if let Some(m) = &mtp {
         m.check(a.sampling.samples, a.sampling.steps).map_err(|e| as_flag(e, "mtp"))?;
