@@ -2,7 +2,7 @@
 //! an offset chosen by its lifetime, so maps that are never alive at the same time share memory.
 //!
 //! With a buffer of its own for each of the paper encoder's feature maps the activations take
-//! 212 MB, and every op writes into memory last touched one prediction earlier, long out of every
+//! ≈ 210 MB, and every op writes into memory last touched one prediction earlier, long out of every
 //! cache. Packed by lifetime they take a fraction of that (the unit test prints both), and an op's
 //! output lands in memory that an op a few steps earlier used.
 //!

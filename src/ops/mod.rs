@@ -20,13 +20,15 @@ pub mod trajectory;
 pub const REQUIRE_AVX512_ENV: &str = "TOPODIFFUSER_REQUIRE_AVX512";
 
 /// For the tests: whether the AVX-512 kernels run on this CPU. Without AVX-512F, panics when
-/// [`REQUIRE_AVX512_ENV`] is set, and otherwise says on stderr that `what` is not tested.
+/// [`REQUIRE_AVX512_ENV`] is `1` (as `TOPODIFFUSER_REQUIRE_GPU`), and otherwise says on stderr
+/// that `what` is not tested.
 #[cfg(test)]
 pub(crate) fn avx512_testable(what: &str) -> bool {
     if skinny_gemm::available() {
         return true;
     }
-    assert!(std::env::var_os(REQUIRE_AVX512_ENV).is_none(), "{REQUIRE_AVX512_ENV} is set, but this CPU has no AVX-512F ({what})");
+    let required = std::env::var(REQUIRE_AVX512_ENV).is_ok_and(|v| v == "1");
+    assert!(!required, "{REQUIRE_AVX512_ENV}=1, but this CPU has no AVX-512F ({what})");
     eprintln!("no AVX-512F: {what} not tested on this CPU");
     false
 }
