@@ -4,11 +4,11 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use topodiffuser::weights::WeightSource;
-use topodiffuser::{rng, BackendChoice, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
+use topodiffuser::{BackendChoice, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
 
 fn predictor(cfg: &ModelConfig) -> (Predictor, Vec<f32>) {
     let p = Predictor::from_source(cfg.clone(), &WeightSource::init(0), false, BackendChoice::Cpu, 5).unwrap();
-    (p, rng::init_normals(0, "input.bev", 5 * cfg.bev.height * cfg.bev.width))
+    (p, topodiffuser::bev::synthetic(0, cfg.bev.height, cfg.bev.width))
 }
 
 fn full_prediction(c: &mut Criterion) {

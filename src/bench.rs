@@ -17,7 +17,6 @@ use crate::ops::conv2d::ConvAlgorithm;
 use crate::ops::skinny_gemm::Precision;
 use crate::plan::Plan;
 use crate::predictor::{BackendChoice, PredictOptions, Prediction, Predictor};
-use crate::rng;
 use crate::weights::WeightSource;
 
 #[derive(Clone, Debug)]
@@ -334,7 +333,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
                 ]);
                 crate::weights::write_f32(&weights_file, &source.drawn(), meta)?;
             }
-            let bev = rng::init_normals(0, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+            let bev = crate::bev::synthetic(0, cfg.bev.height, cfg.bev.width);
             for &k in &opts.samples {
                 for &n in &opts.steps {
                     let first = rows.len();

@@ -150,15 +150,25 @@ fn draw_polyline(plane: &mut [f32], h: usize, w: usize, cfg: &BevConfig, pts: &[
     }
 }
 
-/// The first value of a `[5, height, width]` raster outside 0–1, the range of every channel
-/// (see the module docs): `(channel, row, column, value)`. A raster from [`rasterize`] has none
-/// when its points' reflectance is on KITTI's 0–1 scale ([`crate::scene::Scene::new`] checks
-/// that); [`crate::Predictor::predict`] checks only that the values are finite, so a caller that
-/// builds its rasters otherwise can check them here.
+/// The first value of a `[5, height, width]` raster outside 0–1 (NaN included), the range of
+/// every channel (see the module docs): `(channel, row, column, value)`, the position computed
+/// from `height` and `width`. A raster from [`rasterize`] has none when its points' reflectance
+/// is on KITTI's 0–1 scale ([`crate::scene::Scene::check`] checks that);
+/// [`crate::Predictor::predict`] refuses a raster that has one.
 pub fn out_of_range(data: &[f32], height: usize, width: usize) -> Option<(usize, usize, usize, f32)> {
-    let plane = height * width;
+    let (plane, width) = ((height * width).max(1), width.max(1));
     let i = data.iter().position(|v| !(0.0..=1.0).contains(v))?;
     Some((i / plane, i % plane / width, i % width, data[i]))
+}
+
+/// A random `[5, height, width]` raster in the network's domain, for tests and benchmarks:
+/// `init_normals(seed, "input.bev", 5·H·W)` clipped to 0–1, so about half the values are 0 and a
+/// sixth are 1, as in a sparse real raster (`train/init_weights.py`'s `synthetic_bev`, which the
+/// PyTorch goldens were made from, bit for bit).
+pub fn synthetic(seed: u64, height: usize, width: usize) -> Vec<f32> {
+    let mut data = crate::rng::init_normals(seed, "input.bev", 5 * height * width);
+    data.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+    data
 }
 
 /// Rasterises one scene (SPEC §2).

@@ -9,6 +9,11 @@ use crate::error::{Error, Result};
 use crate::rng;
 use crate::weights::TensorFile;
 
+/// The largest magnitude a supplied noise value may have. The noise is standard normal (a draw
+/// past 10 has probability 10⁻²³); a value far past it is a caller's bug, and one near f32's
+/// limit would overflow in the network, where it would look like overflowing weights.
+pub const MAX_ABS: f32 = 1e6;
+
 /// Where the sampler's Gaussian noise comes from.
 #[derive(Clone, Debug)]
 pub enum Noise {
@@ -50,8 +55,11 @@ impl Noise {
                 let dims = shape.iter().map(usize::to_string).collect::<Vec<_>>().join(", ");
                 return Err(Error::arg("noise", format!("supplied {name} has {} values; [{dims}] is {want}", values.len())));
             }
-            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                return Err(Error::arg("noise", format!("supplied {name} value {i} is {}", values[i])));
+            if let Some(i) = values.iter().position(|v| !(-MAX_ABS..=MAX_ABS).contains(v)) {
+                return Err(Error::arg(
+                    "noise",
+                    format!("supplied {name} value {i} is {:?}: expected standard-normal draws, finite and within ±{MAX_ABS:e}", values[i]),
+                ));
             }
         }
         Ok(())

@@ -63,7 +63,10 @@ pub struct PredictOptions {
     /// K: how many trajectories to draw, `1..=` the `max_samples` the predictor was built for.
     pub samples: usize,
     /// N: DDPM denoising steps, `1..=` the schedule's training steps (checked, then ignored, by
-    /// the MTP baseline).
+    /// the MTP baseline). As diffusers' `DDPMScheduler` (leading spacing), the steps are
+    /// `t = j · (T_train / N)` for `j = N−1 … 0`, so N = 1 is one step at t = 0 from pure noise,
+    /// essentially undenoised, and an N that does not divide the training steps (100 in both
+    /// presets) starts below the last one; the paper samples N = 10.
     pub steps: usize,
     /// The sampler's noise: seeded (the default, seed 0) or supplied.
     pub noise: Noise,
@@ -307,10 +310,11 @@ impl Predictor {
     }
 
     /// Predicts `opts.samples` trajectories for one BEV raster `[5, H0, W0]` (CHW, as
-    /// [`crate::bev::rasterize`] makes it). The raster must be finite; the network's domain is
-    /// 0–1 in every channel, which [`crate::bev::out_of_range`] checks (it is not checked here:
-    /// tests drive the network with arbitrary rasters). Allocates a new [`Prediction`]; a loop
-    /// that predicts frame after frame should keep one and call [`Predictor::predict_into`].
+    /// [`crate::bev::rasterize`] makes it), refusing a raster with a value outside 0–1, the
+    /// range of every channel (a raster built otherwise, with reflectance on a 0–255 scale say,
+    /// would give confident answers from outside the network's domain). Allocates a new
+    /// [`Prediction`]; a loop that predicts frame after frame should keep one and call
+    /// [`Predictor::predict_into`].
     pub fn predict(&mut self, bev: &[f32], opts: &PredictOptions) -> Result<Prediction> {
         let mut out = Prediction::default();
         self.predict_into(bev, opts, &mut out)?;
@@ -328,8 +332,11 @@ impl Predictor {
         if bev.len() != 5 * h * w {
             return Err(Error::arg("bev", format!("expected [5, {h}, {w}] = {} values, got {}", 5 * h * w, bev.len())));
         }
-        if let Some(i) = bev.iter().position(|v| !v.is_finite()) {
-            return Err(Error::arg("bev", format!("non-finite value at flat index {i}")));
+        if let Some((ch, row, col, v)) = crate::bev::out_of_range(bev, h, w) {
+            return Err(Error::arg(
+                "bev",
+                format!("channel {ch}, row {row}, column {col} is {v}: expected 0 to 1, the range of every channel (bev::rasterize)"),
+            ));
         }
         self.check_rows(opts.samples)?;
         if let Some(m) = &self.plan.mtp {

@@ -19,38 +19,65 @@ pub struct Scene {
     pub route: Vec<[f64; 2]>,
 }
 
+/// How far from the ego a history or route point may be, in metres: far past any route a map
+/// gives (a few hundred metres), and far inside the rasteriser's integer pixel range (a point
+/// past ≈ 3·10⁸ m would saturate to a wrong pixel and draw a wrong line on the grid).
+pub const MAX_POLYLINE_M: f64 = 1e6;
+
 impl Scene {
     /// A scene from points and polylines already in memory (a live sensor's, say), refusing what
-    /// [`Scene::load`] refuses in files: no points, a non-finite value, a reflectance off
-    /// KITTI's 0–1 scale, a route of fewer than 2 points. The errors name the argument
-    /// (`points`, `history`, `route`) and the point.
+    /// [`Scene::check`] refuses.
     pub fn new(points: Vec<[f32; 4]>, history: Vec<[f64; 2]>, route: Vec<[f64; 2]>) -> Result<Self> {
-        if points.is_empty() {
+        let scene = Scene { points, history, route };
+        scene.check()?;
+        Ok(scene)
+    }
+
+    /// Refuses no points, a non-finite value, a reflectance off KITTI's 0–1 scale, a polyline
+    /// point farther than [`MAX_POLYLINE_M`], a route of fewer than 2 points and a history of
+    /// one (a polyline of one point draws nothing, as OpenCV's, which the model was trained
+    /// with). The errors name the field (`points`, `history`, `route`) and the point. Allocates
+    /// nothing unless it refuses, so a loop that refills one scene's fields can afford it
+    /// ([`Scene::rasterize_checked_into`] runs it).
+    pub fn check(&self) -> Result<()> {
+        if self.points.is_empty() {
             return Err(Error::arg("points", "an empty scan: expected the LiDAR's points"));
         }
-        if let Some((i, what)) = points.iter().enumerate().find_map(|(i, p)| kitti::point_problem(p).map(|w| (i, w))) {
+        if let Some((i, what)) = self.points.iter().enumerate().find_map(|(i, p)| kitti::point_problem(p).map(|w| (i, w))) {
             return Err(Error::arg("points", format!("point {i} {what}")));
         }
-        for (name, line) in [("history", &history), ("route", &route)] {
+        for (name, line) in [("history", &self.history), ("route", &self.route)] {
             if let Some(i) = line.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
                 return Err(Error::arg(name, format!("point {i} is {:?}: expected finite x, y in metres", line[i])));
             }
+            if let Some(i) = line.iter().position(|p| p.iter().any(|v| v.abs() > MAX_POLYLINE_M)) {
+                return Err(Error::arg(
+                    name,
+                    format!("point {i} is {:?}, more than {MAX_POLYLINE_M} m away: expected x, y in metres in the ego frame", line[i]),
+                ));
+            }
         }
-        if let Some(what) = short_route(&route) {
+        if let Some(what) = short_route(&self.route) {
             return Err(Error::arg("route", what));
         }
-        Ok(Scene { points, history, route })
+        if self.history.len() == 1 {
+            return Err(Error::arg("history", "one point draws no line: expected no points, or at least 2 (past keyframes, oldest first)"));
+        }
+        Ok(())
     }
 
-    /// Reads a velodyne `.bin` and two `x,y` CSV files, refusing anything malformed.
+    /// Reads a velodyne `.bin` and two `x,y` CSV files (the history's may have no rows),
+    /// refusing anything malformed and what [`Scene::check`] refuses, under the file's name.
     pub fn load(scan: &Path, history: &Path, route: &Path) -> Result<Self> {
-        let points = kitti::read_velodyne(scan)?;
-        let history = xy_csv::read_xy_csv(history)?;
-        let route_pts = xy_csv::read_xy_csv(route)?;
-        if let Some(what) = short_route(&route_pts) {
-            return Err(Error::input(route, what));
-        }
-        Ok(Scene { points, history, route: route_pts })
+        let scene =
+            Scene { points: kitti::read_velodyne(scan)?, history: xy_csv::read_xy_csv(history)?, route: xy_csv::read_xy_csv(route)? };
+        scene.check().map_err(|e| match e {
+            Error::Arg { name: "points", what } => Error::input(scan, what),
+            Error::Arg { name: "history", what } => Error::input(history, what),
+            Error::Arg { name: "route", what } => Error::input(route, what),
+            other => other,
+        })?;
+        Ok(scene)
     }
 
     /// The scene's BEV raster (SPEC §2).
@@ -58,12 +85,12 @@ impl Scene {
         bev::rasterize(cfg, &self.points, &self.history, &self.route)
     }
 
-    /// [`Scene::rasterize`], refusing a scan, a route or a non-empty history that draws no pixel
-    /// on the grid: points given in another frame than the ego's (world or map coordinates), in
-    /// other units (millimetres), or far outside the raster, would otherwise leave the channel
-    /// empty and the prediction silently blind to it. A history of one point is refused too: a
-    /// polyline of one point draws nothing (as OpenCV's, which the model was trained with). The
-    /// error is [`Error::Arg`] named `scan`, `route` or `history`.
+    /// [`Scene::rasterize`], refusing what [`Scene::check`] refuses (the fields are public, so a
+    /// loop may have refilled them since [`Scene::new`]) and a scan, a route or a non-empty
+    /// history that draws no pixel on the grid: points given in another frame than the ego's
+    /// (world or map coordinates), in other units (millimetres), or far outside the raster, would
+    /// otherwise leave the channel empty and the prediction silently blind to it. The error is
+    /// [`Error::Arg`] named `points`, `route` or `history`.
     pub fn rasterize_checked(&self, cfg: &BevConfig) -> Result<Bev> {
         let mut raster = Bev::zeros(cfg.height, cfg.width);
         self.rasterize_checked_into(cfg, &mut raster, &mut RasterScratch::default())?;
@@ -73,6 +100,7 @@ impl Scene {
     /// [`Scene::rasterize_checked`] into `raster`, gathering in `scratch` ([`bev::rasterize_into`]):
     /// a loop that keeps both allocates nothing after its first frame.
     pub fn rasterize_checked_into(&self, cfg: &BevConfig, raster: &mut Bev, scratch: &mut RasterScratch) -> Result<()> {
+        self.check()?;
         bev::rasterize_into(cfg, &self.points, &self.history, &self.route, raster, scratch);
         let blank = |ch: usize| raster.channel(ch).iter().all(|&v| v == 0.0);
         let frame = || {
@@ -83,7 +111,7 @@ impl Scene {
         };
         if blank(bev::CH_DENSITY) {
             return Err(Error::arg(
-                "scan",
+                "points",
                 format!(
                     "none of the scan's {} points falls on the grid with a height in [{}, {}] m: expected x, y, z in metres in \
                      the velodyne frame (x forward, y left), crossing the grid (ego x in [{}, {}), y in [{}, {}))",
@@ -99,9 +127,6 @@ impl Scene {
         }
         if blank(bev::CH_ROUTE) {
             return Err(Error::arg("route", format!("the route draws no pixel on the grid: {}", frame())));
-        }
-        if self.history.len() == 1 {
-            return Err(Error::arg("history", "one point draws no line: expected no points, or at least 2 (past keyframes, oldest first)"));
         }
         if self.history.len() >= 2 && blank(bev::CH_HISTORY) {
             return Err(Error::arg("history", format!("the history draws no pixel on the grid: {}", frame())));

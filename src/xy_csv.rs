@@ -4,7 +4,8 @@
 //! * an optional header line `x,y` (case-insensitive, spaces allowed) before the first row;
 //! * one row per point: two finite numbers separated by a comma, optional spaces around them;
 //! * blank lines (and a UTF-8 BOM, and CRLF line ends) are accepted anywhere;
-//! * at least one row.
+//! * no rows at all is an empty list (a history before the first keyframe): the caller says how
+//!   many points it needs.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -46,9 +47,6 @@ pub fn read_xy_csv(path: &Path) -> Result<Vec<[f64; 2]>> {
             xy[k] = v;
         }
         out.push(xy);
-    }
-    if out.is_empty() {
-        return Err(Error::input(path, "expected at least one `x,y` row, found none"));
     }
     Ok(out)
 }

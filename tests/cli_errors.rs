@@ -349,6 +349,15 @@ fn a_scan_off_the_grid_or_a_one_point_history_is_refused() {
     fails_naming(predict(&Inputs { history: one, ..good() }, weights(), &[]), &["one_point_history.csv", "one point draws no line"]);
 }
 
+#[test]
+fn a_history_file_without_rows_is_no_history_as_in_memory() {
+    // The first frame of a drive has no past keyframes; `Scene::new` takes an empty history, and
+    // so does its file.
+    let none = write("no_history.csv", b"x,y\n");
+    let (ok, err) = predict(&Inputs { history: none, ..good() }, weights(), &["--samples", "2", "--steps", "2"]);
+    assert!(ok, "{err}");
+}
+
 /// The untrained checkpoint with its safetensors header (parsed) changed by `edit`, written as
 /// `name`.
 fn with_header(name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {

@@ -17,7 +17,7 @@ fn predict(pool: &rayon::ThreadPool, k: usize, weights: Precision, split: Denois
         let cfg = ModelConfig::preset("compact").unwrap();
         let cpu = CpuOptions { denoiser_weights: weights, denoise_split: split, ..Default::default() };
         let mut p = Predictor::from_source_with(cfg.clone(), &WeightSource::init(3), false, BackendChoice::Cpu, k, cpu).unwrap();
-        let bev = topodiffuser::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+        let bev = topodiffuser::bev::synthetic(1, cfg.bev.height, cfg.bev.width);
         p.predict(&bev, &PredictOptions { samples: k, steps: 4, noise: Noise::Seeded(7) }).unwrap()
     })
 }

@@ -120,7 +120,7 @@ fn compact_random_weights_agree_with_cpu_for_k_1_5_64_and_supplied_noise() {
     let src = WeightSource::init(3);
     let mut g = Predictor::from_source(cfg.clone(), &src, false, BackendChoice::Gpu, 64).unwrap();
     let mut c = Predictor::from_source(cfg.clone(), &WeightSource::init(3), false, BackendChoice::Cpu, 64).unwrap();
-    let bev = topodiffuser::rng::init_normals(3, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+    let bev = topodiffuser::bev::synthetic(3, cfg.bev.height, cfg.bev.width);
     // K = 64 is the buffers' full size; one step keeps lavapipe's share of the test short.
     for (k, steps) in [(1, 3), (5, 10), (64, 1)] {
         let opts = PredictOptions { samples: k, steps, noise: Noise::Seeded(17) };
@@ -161,7 +161,7 @@ fn compact_with_the_wide_conv1d_shape_agrees_with_cpu_and_the_narrow_shape() {
     let Some(ctx) = gpu::test_context() else { return };
     let cfg = ModelConfig::compact();
     let plan = model::build(&cfg, &WeightSource::init(3)).unwrap();
-    let bev = topodiffuser::rng::init_normals(3, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+    let bev = topodiffuser::bev::synthetic(3, cfg.bev.height, cfg.bev.width);
     let coefs = Schedule::new(&cfg.schedule).coefs(10).unwrap();
     let req = Request { samples: 5, coefs: &coefs, noise: &Noise::Seeded(17) };
     let run = |backend: &mut dyn Backend| {

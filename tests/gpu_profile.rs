@@ -26,7 +26,7 @@ fn per_kernel_gpu_times() {
     let steps: usize = std::env::var("STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(10);
     let cfg = ModelConfig::preset(&preset).unwrap();
     let plan = model::build(&cfg, &WeightSource::init(1)).unwrap();
-    let bev = topodiffuser::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+    let bev = topodiffuser::bev::synthetic(1, cfg.bev.height, cfg.bev.width);
     let coefs = Schedule::new(&cfg.schedule).coefs(steps).unwrap();
     let req = Request { samples: rows, coefs: &coefs, noise: &Noise::Seeded(2) };
     let widest = Conv1dShape::widest(&ctx.gpu.limits);

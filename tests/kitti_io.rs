@@ -334,9 +334,12 @@ fn malformed_xy_csv_gives_typed_errors() {
     case("threecol.csv", "x,y\n1,2,3\n", &["line 2", "3 field"]);
     case("nan.csv", "1,2\n\n3,NaN\n", &["line 3", "not finite"]);
     case("inf.csv", "1,inf\n", &["line 1", "not finite"]);
-    case("empty.csv", "", &["at least one"]);
-    case("header_only.csv", "x,y\n", &["at least one"]);
     case("late_header.csv", "1,2\nx,y\n", &["line 2", "`x`"]);
+    // No rows is an empty list (a history before the first keyframe); callers count points.
+    for (name, text) in [("empty.csv", ""), ("header_only.csv", "x,y\n")] {
+        std::fs::write(d.join(name), text).unwrap();
+        assert_eq!(read_xy_csv(&d.join(name)).unwrap(), Vec::<[f64; 2]>::new(), "{name}");
+    }
     let p = d.join("missing.csv");
     assert!(matches!(read_xy_csv(&p), Err(Error::Io { .. })));
     assert!(write_xy_csv(&d.join("w.csv"), &[[f64::NAN, 0.0]]).is_err());

@@ -46,7 +46,7 @@ fn compact_preset_encoder_fits_its_flop_budget() {
 fn compact_random_weights_predict_finite_trajectories() {
     let cfg = ModelConfig::compact();
     let mut p = Predictor::from_source(cfg.clone(), &WeightSource::init(3), false, BackendChoice::Cpu, 5).unwrap();
-    let bev = topodiffuser::rng::init_normals(3, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+    let bev = topodiffuser::bev::synthetic(3, cfg.bev.height, cfg.bev.width);
     let out = p.predict(&bev, &PredictOptions::default()).unwrap();
     assert_eq!(out.trajectories.len(), 5);
     assert!(out.trajectories.iter().flatten().all(|w| w[0].is_finite() && w[1].is_finite()));

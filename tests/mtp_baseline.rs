@@ -107,9 +107,9 @@ fn the_masked_channels_do_not_reach_the_network() {
     let run = |p: &mut Predictor, b: &[f32]| p.predict(b, &PredictOptions { samples: 1, ..Default::default() }).unwrap().cond;
     let base = run(&mut p, &bev);
     let mut hist = bev.clone();
-    hist[4 * plane..].iter_mut().for_each(|v| *v += 1.0);
+    hist[4 * plane..].iter_mut().for_each(|v| *v = 1.0 - *v); // another raster in the 0–1 range
     assert_eq!(run(&mut p, &hist), base, "history channel must be ignored by an LM model");
     let mut route = bev.clone();
-    route[3 * plane..4 * plane].iter_mut().for_each(|v| *v += 1.0);
+    route[3 * plane..4 * plane].iter_mut().for_each(|v| *v = 1.0 - *v);
     assert_ne!(run(&mut p, &route), base, "route channel must reach an LM model");
 }

@@ -22,7 +22,8 @@ fn route() -> Vec<[f64; 2]> {
 #[test]
 fn an_in_memory_scene_is_refused_as_its_files_would_be() {
     let good = vec![[10.0f32, 2.0, -1.0, 0.4]];
-    assert!(Scene::new(good.clone(), vec![[0.0, -2.0]], route()).is_ok());
+    assert!(Scene::new(good.clone(), vec![[0.0, -4.0], [0.0, -2.0]], route()).is_ok());
+    assert!(Scene::new(good.clone(), vec![], route()).is_ok(), "no history yet");
     // Reflectance on a 0–255 scale, as some drivers report it.
     let (name, what) = arg_error(Scene::new(vec![[10.0, 2.0, -1.0, 0.4], [5.0, 1.0, -1.2, 87.0]], vec![], route()));
     assert_eq!(name, "points");
@@ -39,6 +40,37 @@ fn an_in_memory_scene_is_refused_as_its_files_would_be() {
     let (name, what) = arg_error(Scene::new(vec![], vec![], route()));
     assert_eq!(name, "points");
     assert!(what.contains("empty scan"), "{what}");
+    // A history of one point draws nothing, wherever it is.
+    for one in [[0.0, -2.0], [4000.0, 9000.0]] {
+        let (name, what) = arg_error(Scene::new(vec![[10.0, 2.0, -1.0, 0.4]], vec![one], route()));
+        assert_eq!(name, "history");
+        assert!(what.contains("one point draws no line"), "{what}");
+    }
+    // A sentinel far past any route (1e9 m would saturate the rasteriser's pixel to a corner).
+    let mut far = route();
+    far[3] = [1e9, 0.0];
+    let (name, what) = arg_error(Scene::new(vec![[10.0, 2.0, -1.0, 0.4]], vec![], far));
+    assert_eq!(name, "route");
+    assert!(what.contains("point 3") && what.contains("more than 1000000 m away"), "{what}");
+}
+
+#[test]
+fn a_scene_whose_fields_were_refilled_is_checked_again_when_it_is_rasterised() {
+    // The fields are public, so a loop may refill one scene frame after frame; the checked
+    // rasteriser must refuse what `Scene::new` would have.
+    let cfg = ModelConfig::compact().bev;
+    let mut scene = Scene::new(vec![[10.0, 2.0, -1.0, 0.4], [6.0, -3.0, 0.5, 0.9]], vec![], route()).unwrap();
+    assert!(scene.rasterize_checked(&cfg).is_ok());
+    scene.points[1][3] = 0.9 * 255.0;
+    let (name, what) = arg_error(scene.rasterize_checked(&cfg));
+    assert_eq!(name, "points");
+    assert!(what.contains("point 1") && what.contains("reflectance"), "{what}");
+    scene.points[1][3] = 0.9;
+    scene.history = vec![[0.0, -2.0]];
+    assert_eq!(arg_error(scene.rasterize_checked(&cfg)).0, "history");
+    scene.history.clear();
+    scene.route.truncate(1);
+    assert_eq!(arg_error(scene.rasterize_checked(&cfg)).0, "route");
 }
 
 #[test]
@@ -53,15 +85,8 @@ fn a_route_off_the_grid_is_refused_by_name_and_a_raster_off_its_range_is_found()
     // A scan in millimetres: every point lands kilometres off the grid.
     let mm = Scene::new(vec![[10_000.0, 2_000.0, -1_000.0, 0.4], [6_000.0, -3_000.0, 500.0, 0.9]], vec![], route()).unwrap();
     let (name, what) = arg_error(mm.rasterize_checked(&cfg));
-    assert_eq!(name, "scan");
+    assert_eq!(name, "points");
     assert!(what.contains("none of the scan's 2 points falls on the grid") && what.contains("metres"), "{what}");
-    // A history of one point draws nothing, wherever it is.
-    for one in [[0.0, -2.0], [4000.0, 9000.0]] {
-        let scene = Scene::new(vec![[10.0, 2.0, -1.0, 0.4]], vec![one], route()).unwrap();
-        let (name, what) = arg_error(scene.rasterize_checked(&cfg));
-        assert_eq!(name, "history");
-        assert!(what.contains("one point draws no line"), "{what}");
-    }
     let scene = Scene::new(vec![[10.0, 2.0, -1.0, 0.4]], vec![], route()).unwrap();
     let mut raster = scene.rasterize_checked(&cfg).unwrap();
     assert_eq!(bev::out_of_range(&raster.data, raster.height, raster.width), None);
@@ -93,15 +118,35 @@ fn supplied_noise_of_the_wrong_shape_or_not_finite_is_an_error_not_a_panic() {
     let run = |p: &mut Predictor, noise: Noise| p.predict(&bev, &PredictOptions { samples: k, steps: n, noise });
     let per = k * t * 2;
     assert!(run(&mut p, supplied(t, per, n * per, 0.1)).is_ok());
+    assert!(run(&mut p, supplied(t, per, n * per, -topodiffuser::noise::MAX_ABS)).is_ok(), "the bound itself is allowed");
     for (noise, expect) in [
         (supplied(t, per - 1, n * per, 0.1), format!("x_T has {} values; [{k}, {t}, 2] is {per}", per - 1)),
         (supplied(t, per, 0, 0.1), format!("z has 0 values; [{n}, {k}, {t}, 2] is {}", n * per)),
         (supplied(1, 2 * k, n * 2 * k, 0.1), format!("T = 1 waypoints; the request is K = {k}, N = {n}, the model's T = {t}")),
         (supplied(t, per, n * per, f32::NAN), format!("x_T value {} is NaN", per - 1)),
+        // Finite, but far past any standard-normal draw: it would overflow in the network and
+        // be reported as overflowing weights.
+        (supplied(t, per, n * per, 1e38), format!("x_T value {} is 1e38: expected standard-normal draws, finite and within ±1e6", per - 1)),
     ] {
         let (name, what) = arg_error(run(&mut p, noise));
         assert_eq!(name, "noise");
         assert!(what.contains(&expect), "`{what}` does not say `{expect}`");
+    }
+}
+
+#[test]
+fn a_raster_outside_the_rasterisers_range_is_refused_by_channel_row_and_column() {
+    let (mut p, bev) = compact_predictor(1);
+    let (h, w) = (p.config().bev.height, p.config().bev.width);
+    let opts = PredictOptions { samples: 1, steps: 2, noise: Noise::Seeded(1) };
+    assert!(p.predict(&bev, &opts).is_ok());
+    // Reflectance on a 0–255 scale in a raster built by the caller, a negative value, a NaN.
+    for (ch, row, col, v, says) in [(0, 3, 4, 87.0, "is 87"), (2, h - 1, w - 1, -0.5, "is -0.5"), (4, 0, 0, f32::NAN, "is NaN")] {
+        let mut bad = bev.clone();
+        bad[(ch * h + row) * w + col] = v;
+        let (name, what) = arg_error(p.predict(&bad, &opts));
+        assert_eq!(name, "bev");
+        assert!(what.starts_with(&format!("channel {ch}, row {row}, column {col} {says}: expected 0 to 1")), "{what}");
     }
 }
 

@@ -11,7 +11,8 @@ reshaped to S in C order; then, in float64 of those float32 values, by the name'
     weight, len(S) >= 2          n / sqrt(prod(S[1:]))  (conv, deconv [in,out,k..], linear)
 
 rounded once to float32. The synthetic input is `bev` = init_normals(seed, "input.bev", 5*H0*W0)
-reshaped to [5, H0, W0] (raw normals). Usage:
+clipped to [0, 1] (the raster's range, which the engine's predictor enforces) and reshaped to
+[5, H0, W0]; Rust's `bev::synthetic` is the same, bit for bit. Usage:
 
     python train/init_weights.py --config paper --seed 1 --out weights/random_paper.safetensors
 """
@@ -66,7 +67,8 @@ def init_state_dict(model, seed: int) -> dict:
 
 
 def synthetic_bev(seed: int, height: int, width: int, channels: int = 5) -> np.ndarray:
-    return rng.init_normals(seed, "input.bev", channels * height * width).reshape(channels, height, width)
+    normals = rng.init_normals(seed, "input.bev", channels * height * width)
+    return np.clip(normals, np.float32(0.0), np.float32(1.0)).reshape(channels, height, width)
 
 
 def main() -> None:

@@ -379,7 +379,7 @@ fn load_scene(a: &SceneArgs, cfg: &ModelConfig) -> Result<(scene::Scene, topodif
             let scene = scene::Scene::load(s, h, r)?;
             // The library names the polyline; the error names the file it came from.
             let raster = scene.rasterize_checked(&cfg.bev).map_err(|e| match e {
-                Error::Arg { name: "scan", what } => Error::input(s, what),
+                Error::Arg { name: "points", what } => Error::input(s, what),
                 Error::Arg { name: "route", what } => Error::input(r, what),
                 Error::Arg { name: "history", what } => Error::input(h, what),
                 other => other,

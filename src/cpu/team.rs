@@ -465,7 +465,7 @@ mod tests {
     fn a_team_that_hands_over_part_way_computes_what_the_row_split_does() {
         let cfg = ModelConfig::preset("compact").unwrap();
         let plan = model::build(&cfg, &WeightSource::init(3)).unwrap();
-        let bev = crate::rng::init_normals(1, "input.bev", 5 * cfg.bev.height * cfg.bev.width);
+        let bev = crate::bev::synthetic(1, cfg.bev.height, cfg.bev.width);
         let coefs = Schedule::new(&cfg.schedule).coefs(5).unwrap();
         let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
         let run = |k: usize, split: DenoiseSplit, handover: Option<Handover>| {

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use topodiffuser::weights::{TensorFile, WeightSource};
-use topodiffuser::{rng, BackendChoice, CpuOptions, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
+use topodiffuser::{BackendChoice, CpuOptions, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
 
 /// Activations: |a − b| ≤ REL · max(|b|, rms(b)) element-wise.
 pub const REL: f32 = 1e-4;
@@ -59,7 +59,7 @@ impl Golden {
             self.tensor("bev")
         } else {
             let (h, w) = (self.config.bev.height, self.config.bev.width);
-            rng::init_normals(self.init_seed, "input.bev", 5 * h * w)
+            topodiffuser::bev::synthetic(self.init_seed, h, w)
         }
     }
 
