@@ -22,8 +22,9 @@ pub enum Error {
     /// A caller-supplied argument is out of range (K, steps, seed...).
     #[error("argument {name}: {what}")]
     Arg { name: &'static str, what: String },
-    /// A prediction came out non-finite: weights whose values, though finite, overflow f32
-    /// through the network (the raster, the noise and the config are checked before it runs).
+    /// A prediction came out non-finite, or its first ε̂ far past the standard-normal range:
+    /// weights whose values, though finite, overflow f32 through the network (the raster, the
+    /// noise and the config are checked before it runs). It names the first output affected.
     #[error("prediction: {0}")]
     NonFinite(String),
     /// An executor broke one of its own guarantees: a bug in this crate.

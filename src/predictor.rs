@@ -133,7 +133,7 @@ pub struct Predictor {
 fn finite(values: &[f32], what: &str) -> Result<()> {
     match values.iter().position(|v| !v.is_finite()) {
         Some(i) => Err(Error::NonFinite(format!(
-            "{what}: value {i} is {}: the weights, though finite, overflow f32 somewhere in the network",
+            "{what}: value {i} is {}: the weights, though finite, overflow f32 by this point in the network",
             values[i]
         ))),
         None => Ok(()),
@@ -355,6 +355,20 @@ impl Predictor {
         let req = Request { samples: opts.samples, coefs: &self.coefs.1, noise: &opts.noise };
         let raw = &mut self.raw;
         self.backend.predict(&self.plan, bev, &req, raw)?;
+        // In the order the network computes them, so the error names the first part that
+        // overflowed: the sampler's clipping of x̂₀ would turn an infinite ε̂ into a finite,
+        // plausible-looking trajectory.
+        finite(&raw.cond, "condition c (the encoder's output)")?;
+        // ε̂ estimates standard-normal noise: one past the supplied noise's bound is the weights'
+        // doing, and would be clipped away as silently as an infinite one.
+        let eps_bound = crate::noise::MAX_ABS;
+        if let Some(i) = raw.first_eps.iter().position(|v| !(-eps_bound..=eps_bound).contains(v)) {
+            return Err(Error::NonFinite(format!(
+                "first step's ε̂ (the denoiser's output): value {i} is {:?}, where the denoiser estimates standard-normal \
+                 noise (expected within ±{eps_bound:e}): the weights, though finite, blow it up",
+                raw.first_eps[i]
+            )));
+        }
         finite(&raw.trajectories, "trajectories")?;
         let t = self.config.waypoints;
         waypoints(&raw.trajectories, t, &mut out.trajectories, &mut self.spare_trajectories);
@@ -376,6 +390,7 @@ impl Predictor {
         let req = Request { samples: modes, coefs: &[], noise: &Noise::Seeded(0) };
         let raw = &mut self.raw;
         self.backend.predict(&self.plan, bev, &req, raw)?;
+        finite(&raw.cond, "condition c (the encoder's output)")?;
         finite(&raw.trajectories, "trajectories")?;
         let logits = raw.mode_logits.as_deref().ok_or_else(|| Error::Internal("the executor returned no mode logits".into()))?;
         finite(logits, "mode logits")?;

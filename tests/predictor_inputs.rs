@@ -150,6 +150,48 @@ fn a_raster_outside_the_rasterisers_range_is_refused_by_channel_row_and_column()
     }
 }
 
+/// A compact predictor whose random weights are multiplied by `scale(name)`, loaded from a file
+/// as a user's would be.
+fn scaled_weights(file: &str, scale: impl Fn(&str) -> f32) -> Predictor {
+    let cfg = ModelConfig::compact();
+    let src = WeightSource::init(5);
+    topodiffuser::model::build(&cfg, &src).unwrap();
+    let tensors: Vec<_> = (src.drawn().into_iter())
+        .map(|(name, shape, data)| {
+            let s = scale(&name);
+            (name, shape, data.into_iter().map(|v| v * s).collect())
+        })
+        .collect();
+    let path = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(file);
+    topodiffuser::weights::write_f32(&path, &tensors, Default::default()).unwrap();
+    let file = topodiffuser::weights::TensorFile::open(&path).unwrap();
+    Predictor::from_source(cfg, &WeightSource::file(file), false, BackendChoice::Cpu, 1).unwrap()
+}
+
+#[test]
+fn weights_that_overflow_are_named_by_the_first_output_they_reach() {
+    // Finite weights can still overflow f32 in the network. The sampler clips x̂₀ to ±1, which
+    // turns an infinite ε̂ into a finite, plausible trajectory, so the outputs are checked in the
+    // order the network makes them, and the error names the first that overflowed.
+    let (_, bev) = compact_predictor(1);
+    let opts = PredictOptions { samples: 1, steps: 3, noise: Noise::Seeded(2) };
+    let overflow = |p: &mut Predictor| match p.predict(&bev, &opts) {
+        Err(Error::NonFinite(what)) => what,
+        other => panic!("expected a non-finite prediction, got {other:?}"),
+    };
+    assert!(scaled_weights("unscaled.safetensors", |_| 1.0).predict(&bev, &opts).is_ok());
+    // Two linear layers of the encoder's MLP at 1e25 each: c reaches 1e50.
+    let mlp = ["feature_encoder.encoder.3.weight", "feature_encoder.encoder.6.weight"];
+    let mut enc = scaled_weights("encoder_overflow.safetensors", |n| if mlp.iter().any(|m| n.ends_with(m)) { 1e25 } else { 1.0 });
+    let what = overflow(&mut enc);
+    assert!(what.starts_with("condition c (the encoder's output): value"), "{what}");
+    // The U-Net's last convolution at 1e38: ε̂ reaches 1e38, finite; the clipped x̂₀ hid it (the
+    // prediction came out Ok, its trajectories plausible).
+    let mut unet = scaled_weights("unet_overflow.safetensors", |n| if n.ends_with("final_conv.1.weight") { 1e38 } else { 1.0 });
+    let what = overflow(&mut unet);
+    assert!(what.starts_with("first step's ε̂ (the denoiser's output): value"), "{what}");
+}
+
 #[test]
 fn predict_into_gives_what_predict_gives_after_any_earlier_k() {
     let (mut p, bev) = compact_predictor(5);
