@@ -30,8 +30,9 @@ fn main() -> topodiffuser::Result<()> {
         let (mut raster, mut scratch) = (Bev::zeros(grid.height, grid.width), RasterScratch::default());
         for frame in 0..10u64 {
             // A new frame, handed over as owned vectors (cloned here, moved in by a driver):
-            // checked (finite values, reflectance 0–1, a route of 2+ points), then rasterised,
-            // refusing a route that misses the grid (another frame than the ego's).
+            // checked (finite values, reflectance 0–1, a route of 2+ points, a history of none or
+            // 2+), then rasterised, refusing a route that misses the grid (another frame than the
+            // ego's).
             let scene = Scene::new(points.clone(), history.clone(), route.clone())?;
             scene.rasterize_checked_into(&grid, &mut raster, &mut scratch)?;
             let opts = PredictOptions { samples: 5, steps: 10, noise: Noise::Seeded(frame) };

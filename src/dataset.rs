@@ -222,7 +222,8 @@ impl DatasetReader {
         let counts = meta["counts"].as_object().ok_or_else(|| Error::input(&path, "field `counts`: expected an object"))?;
         // The writer names sequences by their KITTI number; a key that is not one would name a
         // directory outside the dataset (`..`) and key no scene's noise.
-        if let Some(key) = counts.keys().find(|k| k.parse::<u32>().is_err()) {
+        let number = |k: &str| !k.is_empty() && k.bytes().all(|b| b.is_ascii_digit()) && k.parse::<u32>().is_ok();
+        if let Some(key) = counts.keys().find(|k| !number(k)) {
             return Err(Error::input(&path, format!("field `counts`: key `{key}`: expected a KITTI sequence number such as \"08\"")));
         }
         Ok(DatasetReader { root: root.to_path_buf(), config, sequences: counts.keys().cloned().collect() })

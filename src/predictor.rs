@@ -358,6 +358,7 @@ impl Predictor {
         // In the order the network computes them, so the error names the first part that
         // overflowed: the sampler's clipping of x̂₀ would turn an infinite ε̂ into a finite,
         // plausible-looking trajectory.
+        finite(&raw.road_map, "road map (the encoder's segmentation head)")?;
         finite(&raw.cond, "condition c (the encoder's output)")?;
         // ε̂ estimates standard-normal noise: one past the supplied noise's bound is the weights'
         // doing, and would be clipped away as silently as an infinite one.
@@ -390,6 +391,7 @@ impl Predictor {
         let req = Request { samples: modes, coefs: &[], noise: &Noise::Seeded(0) };
         let raw = &mut self.raw;
         self.backend.predict(&self.plan, bev, &req, raw)?;
+        finite(&raw.road_map, "road map (the encoder's segmentation head)")?;
         finite(&raw.cond, "condition c (the encoder's output)")?;
         finite(&raw.trajectories, "trajectories")?;
         let logits = raw.mode_logits.as_deref().ok_or_else(|| Error::Internal("the executor returned no mode logits".into()))?;

@@ -134,12 +134,15 @@ fn malformed_safetensors_header_is_refused() {
 }
 
 #[test]
-fn a_device_given_as_a_file_is_refused_before_it_is_read() {
+fn an_endless_stream_given_as_a_file_is_refused_and_dev_null_is_empty() {
     // /dev/zero has no end: read whole, it would take memory until the process is killed.
     let zero = Path::new("/dev/zero");
-    fails_naming(predict(&good(), zero, &[]), &["/dev/zero", "a device, not a file"]);
-    fails_naming(predict(&Inputs { scan: zero.to_path_buf(), ..good() }, weights(), &[]), &["/dev/zero", "a device"]);
-    fails_naming(predict(&Inputs { route: zero.to_path_buf(), ..good() }, weights(), &[]), &["/dev/zero", "a device"]);
+    fails_naming(predict(&Inputs { scan: zero.to_path_buf(), ..good() }, weights(), &[]), &["/dev/zero", "more than 256 MiB"]);
+    // /dev/null is an empty file: no history, or an empty scan (refused as one).
+    let null = Path::new("/dev/null");
+    let (ok, err) = predict(&Inputs { history: null.to_path_buf(), ..good() }, weights(), &["--samples", "1", "--steps", "1"]);
+    assert!(ok, "{err}");
+    fails_naming(predict(&Inputs { scan: null.to_path_buf(), ..good() }, weights(), &[]), &["/dev/null", "empty velodyne file"]);
 }
 
 #[test]

@@ -21,6 +21,7 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+import init_weights  # noqa: E402
 import model as M  # noqa: E402
 
 
@@ -66,7 +67,8 @@ def main():
     net = net.to(dev)
     h, w, t = cfg["bev"]["height"], cfg["bev"]["width"], cfg["waypoints"]
     g = torch.Generator().manual_seed(0)
-    bev = torch.randn(1, 5, h, w, generator=g).to(dev)
+    # The raster `topodiffuser bench` feeds (bev::synthetic, seed 0): normals clipped to 0-1.
+    bev = torch.from_numpy(init_weights.synthetic_bev(0, h, w))[None].to(dev)
     x_t = torch.randn(a.samples, t, 2, generator=g).to(dev)
     z = torch.randn(a.steps, a.samples, t, 2, generator=g).to(dev)
 
