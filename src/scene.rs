@@ -71,12 +71,7 @@ impl Scene {
     pub fn load(scan: &Path, history: &Path, route: &Path) -> Result<Self> {
         let scene =
             Scene { points: kitti::read_velodyne(scan)?, history: xy_csv::read_xy_csv(history)?, route: xy_csv::read_xy_csv(route)? };
-        scene.check().map_err(|e| match e {
-            Error::Arg { name: "points", what } => Error::input(scan, what),
-            Error::Arg { name: "history", what } => Error::input(history, what),
-            Error::Arg { name: "route", what } => Error::input(route, what),
-            other => other,
-        })?;
+        scene.check().map_err(|e| in_files(e, scan, history, route))?;
         Ok(scene)
     }
 
@@ -132,6 +127,18 @@ impl Scene {
             return Err(Error::arg("history", format!("the history draws no pixel on the grid: {}", frame())));
         }
         Ok(())
+    }
+}
+
+/// `e` under the file its field came from, for a scene read from files: an [`Error::Arg`] named
+/// `points`, `history` or `route` (as [`Scene::check`] and [`Scene::rasterize_checked`] name
+/// them) becomes an [`Error::Input`] naming the scan, history or route file.
+pub fn in_files(e: Error, scan: &Path, history: &Path, route: &Path) -> Error {
+    match e {
+        Error::Arg { name: "points", what } => Error::input(scan, what),
+        Error::Arg { name: "history", what } => Error::input(history, what),
+        Error::Arg { name: "route", what } => Error::input(route, what),
+        other => other,
     }
 }
 

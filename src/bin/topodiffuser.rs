@@ -377,13 +377,8 @@ fn load_scene(a: &SceneArgs, cfg: &ModelConfig) -> Result<(scene::Scene, topodif
     match (&a.scan, &a.history, &a.route) {
         (Some(s), Some(h), Some(r)) => {
             let scene = scene::Scene::load(s, h, r)?;
-            // The library names the polyline; the error names the file it came from.
-            let raster = scene.rasterize_checked(&cfg.bev).map_err(|e| match e {
-                Error::Arg { name: "points", what } => Error::input(s, what),
-                Error::Arg { name: "route", what } => Error::input(r, what),
-                Error::Arg { name: "history", what } => Error::input(h, what),
-                other => other,
-            })?;
+            // The library names the field; the error names the file it came from.
+            let raster = scene.rasterize_checked(&cfg.bev).map_err(|e| scene::in_files(e, s, h, r))?;
             Ok((scene, raster))
         }
         _ => Err(Error::arg("scene", "give --scan, --history and --route (or --bev)")),
