@@ -49,6 +49,57 @@ pub struct BenchOptions {
     pub peer_compile_samples: Vec<usize>,
 }
 
+impl BenchOptions {
+    /// Refuses what [`run`] cannot run, before any configuration runs: no timed prediction, an
+    /// unknown preset, a K or step count out of range, an empty list, or a CPU option asked of
+    /// another backend.
+    pub fn check(&self) -> Result<()> {
+        if self.iters == 0 {
+            return Err(crate::error::Error::arg("iters", "expected at least 1 timed prediction per configuration"));
+        }
+        for (name, empty) in [
+            ("backends", self.backends.is_empty()),
+            ("presets", self.presets.is_empty()),
+            ("samples", self.samples.is_empty()),
+            ("steps", self.steps.is_empty()),
+        ] {
+            if empty {
+                return Err(crate::error::Error::arg(name, "expected at least one value"));
+            }
+        }
+        for preset in &self.presets {
+            let cfg = ModelConfig::preset(preset)?;
+            for &n in &self.steps {
+                crate::model::sampler::Schedule::new(&cfg.schedule).coefs(n)?;
+            }
+        }
+        for &k in &self.samples {
+            crate::predictor::check_samples(k)?;
+        }
+        if self.denoiser_weights.is_empty() {
+            return Err(crate::error::Error::arg("denoiser-weights", "expected at least one of f32, f16"));
+        }
+        if let Some(b) = self.backends.iter().find(|&&b| precisions(self, b).is_empty()) {
+            return Err(crate::error::Error::arg("denoiser-weights", format!("{b} runs f32 denoiser weights only (f16 is a cpu option)")));
+        }
+        if self.denoise_splits.is_empty() {
+            return Err(crate::error::Error::arg("denoise-split", "expected at least one of auto, team, rows"));
+        }
+        if let Some(b) = self.backends.iter().find(|&&b| splits(self, b).is_empty()) {
+            return Err(crate::error::Error::arg("denoise-split", format!("{b} runs the auto split only (team and rows are cpu options)")));
+        }
+        if self.encoder_convs != ConvAlgorithm::default() {
+            if let Some(b) = self.backends.iter().find(|&&b| b != BackendChoice::Cpu) {
+                return Err(crate::error::Error::arg(
+                    "encoder-convs",
+                    format!("{b} runs its own convolutions ({} is a cpu option)", self.encoder_convs),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Where the PyTorch peer runs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -101,6 +152,7 @@ pub struct BenchRow {
     pub preset: String,
     pub samples: usize,
     pub steps: usize,
+    /// Timed predictions: the sample the quantiles are over.
     pub iters: usize,
     pub p50_s: f64,
     pub p99_s: f64,
@@ -215,6 +267,69 @@ fn splits(opts: &BenchOptions, backend: BackendChoice) -> Vec<DenoiseSplit> {
     opts.denoise_splits.iter().copied().filter(|&s| backend == BackendChoice::Cpu || s == DenoiseSplit::Auto).collect()
 }
 
+/// The timed predictions of one configuration on one predictor, one entry each, and the
+/// [`BenchRow`] they make: `topodiffuser bench`'s rows, and `benches/predict.rs`'s table of every
+/// prediction criterion timed.
+#[derive(Clone, Debug, Default)]
+pub struct Timings {
+    total: Vec<f64>,
+    encoder: Vec<f64>,
+    denoise: Vec<f64>,
+    host: Vec<f64>,
+    dispatches: Option<usize>,
+}
+
+impl Timings {
+    /// Records one prediction: `total_s` as its caller timed it (the whole `predict_into` call),
+    /// its stages as `out` reports them.
+    pub fn push(&mut self, total_s: f64, out: &Prediction) {
+        self.total.push(total_s);
+        self.encoder.push(out.times.encoder_s);
+        self.denoise.push(out.times.denoise_s);
+        self.host.extend(out.times.host_s);
+        self.dispatches = out.dispatches;
+    }
+
+    /// Predictions recorded.
+    pub fn len(&self) -> usize {
+        self.total.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.total.is_empty()
+    }
+
+    /// The row of `p`'s predictions with `k` samples and `n` steps of `preset` (no peer).
+    ///
+    /// # Panics
+    /// If no prediction was recorded.
+    pub fn row(&self, p: &Predictor, preset: &str, k: usize, n: usize) -> BenchRow {
+        assert!(!self.is_empty(), "a benchmark row needs at least one timed prediction");
+        let flops = prediction_flops(p.plan(), k, n);
+        let p50 = quantile(&self.total, 0.5);
+        let encoder_p50 = quantile(&self.encoder, 0.5);
+        BenchRow {
+            backend: p.backend_name().to_string(),
+            real_gpu: p.on_real_gpu(),
+            preset: preset.to_string(),
+            samples: k,
+            steps: n,
+            iters: self.len(),
+            p50_s: p50,
+            p99_s: quantile(&self.total, 0.99),
+            max_s: quantile(&self.total, 1.0),
+            encoder_p50_s: encoder_p50,
+            denoise_p50_s: quantile(&self.denoise, 0.5),
+            flops,
+            gflops_per_s: flops / p50 / 1e9,
+            encoder_gflops_per_s: 2.0 * Plan::macs(&p.plan().encoder, k) as f64 / encoder_p50 / 1e9,
+            dispatches: self.dispatches,
+            host_p50_s: (!self.host.is_empty()).then(|| quantile(&self.host, 0.5)),
+            peer: Vec::new(),
+        }
+    }
+}
+
 /// One configuration on each predictor (no peer yet): their warm-ups, then `opts.iters` rounds
 /// of one timed prediction each, so that the host's drift falls on all of them alike. Each
 /// predicts into a `Prediction` it keeps, as a real-time loop would (`predict_into`).
@@ -226,43 +341,15 @@ fn time_rows(predictors: &mut [Predictor], preset: &str, bev: &[f32], k: usize, 
             p.predict_into(bev, &o, &mut out)?;
         }
     }
-    let mut times = vec![(Vec::new(), Vec::new(), Vec::new(), Vec::new(), None); predictors.len()];
+    let mut timings = vec![Timings::default(); predictors.len()];
     for _ in 0..opts.iters {
-        for (p, (total, enc, den, host, dispatches)) in predictors.iter_mut().zip(&mut times) {
-            let t = Instant::now();
+        for (p, t) in predictors.iter_mut().zip(&mut timings) {
+            let start = Instant::now();
             p.predict_into(bev, &o, &mut out)?;
-            total.push(t.elapsed().as_secs_f64());
-            enc.push(out.times.encoder_s);
-            den.push(out.times.denoise_s);
-            host.extend(out.times.host_s);
-            *dispatches = out.dispatches;
+            t.push(start.elapsed().as_secs_f64(), &out);
         }
     }
-    Ok((predictors.iter().zip(times))
-        .map(|(p, (total, enc, den, host, dispatches))| {
-            let flops = prediction_flops(p.plan(), k, n);
-            let p50 = quantile(&total, 0.5);
-            BenchRow {
-                backend: p.backend_name().to_string(),
-                real_gpu: p.on_real_gpu(),
-                preset: preset.to_string(),
-                samples: k,
-                steps: n,
-                iters: opts.iters,
-                p50_s: p50,
-                p99_s: quantile(&total, 0.99),
-                max_s: quantile(&total, 1.0),
-                encoder_p50_s: quantile(&enc, 0.5),
-                denoise_p50_s: quantile(&den, 0.5),
-                flops,
-                gflops_per_s: flops / p50 / 1e9,
-                encoder_gflops_per_s: 2.0 * Plan::macs(&p.plan().encoder, k) as f64 / quantile(&enc, 0.5) / 1e9,
-                dispatches,
-                host_p50_s: (!host.is_empty()).then(|| quantile(&host, 0.5)),
-                peer: Vec::new(),
-            }
-        })
-        .collect())
+    Ok(predictors.iter().zip(&timings).map(|(p, t)| t.row(p, preset, k, n)).collect())
 }
 
 /// Pause after each peer run before our next configuration.
@@ -272,39 +359,7 @@ const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
 /// denoising split), built for the largest K. A configuration's rows (one per precision and
 /// split) run interleaved, prediction by prediction, then the peer once for all of them.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
-    if opts.iters == 0 {
-        return Err(crate::error::Error::arg("iters", "expected at least 1 timed prediction per configuration"));
-    }
-    // Every preset, K and step count, refused before any configuration runs.
-    for preset in &opts.presets {
-        let cfg = ModelConfig::preset(preset)?;
-        for &n in &opts.steps {
-            crate::model::sampler::Schedule::new(&cfg.schedule).coefs(n)?;
-        }
-    }
-    for &k in &opts.samples {
-        crate::predictor::check_samples(k)?;
-    }
-    if opts.denoiser_weights.is_empty() {
-        return Err(crate::error::Error::arg("denoiser-weights", "expected at least one of f32, f16"));
-    }
-    if let Some(b) = opts.backends.iter().find(|&&b| precisions(opts, b).is_empty()) {
-        return Err(crate::error::Error::arg("denoiser-weights", format!("{b} runs f32 denoiser weights only (f16 is a cpu option)")));
-    }
-    if opts.denoise_splits.is_empty() {
-        return Err(crate::error::Error::arg("denoise-split", "expected at least one of auto, team, rows"));
-    }
-    if let Some(b) = opts.backends.iter().find(|&&b| splits(opts, b).is_empty()) {
-        return Err(crate::error::Error::arg("denoise-split", format!("{b} runs the auto split only (team and rows are cpu options)")));
-    }
-    if opts.encoder_convs != ConvAlgorithm::default() {
-        if let Some(b) = opts.backends.iter().find(|&&b| b != BackendChoice::Cpu) {
-            return Err(crate::error::Error::arg(
-                "encoder-convs",
-                format!("{b} runs its own convolutions ({} is a cpu option)", opts.encoder_convs),
-            ));
-        }
-    }
+    opts.check()?;
     let configs = opts.presets.len() * opts.samples.len() * opts.steps.len();
     let total = configs * opts.backends.iter().map(|&b| precisions(opts, b).len() * splits(opts, b).len()).sum::<usize>();
     let bar = crate::dataset::progress_bar(opts.progress, total as u64, "bench");
@@ -372,22 +427,19 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     Ok(rows)
 }
 
-/// The rows as a markdown table; a failed peer run is listed under it, once per configuration
-/// (its rows share the run).
+/// The rows as a markdown table, with the PyTorch peer's columns when a row has a peer run; a
+/// failed peer run is listed under it, once per configuration (its rows share the run).
 pub fn markdown(rows: &[BenchRow]) -> String {
+    let with_peer = rows.iter().any(|r| !r.peer.is_empty());
     let mut s = String::from(
-        "| backend | preset | K | steps | p50 (ms) | p99 (ms) | max (ms) | encoder p50 (ms) | denoise p50 (ms) | GFLOP / prediction | GFLOP/s | encoder GFLOP/s | PyTorch eager p50 (ms) | ours / eager | torch.compile p50 (ms) | ours / compile |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| backend | preset | K | steps | p50 (ms) | p99 (ms) | max (ms) | encoder p50 (ms) | denoise p50 (ms) | GFLOP / prediction | GFLOP/s | encoder GFLOP/s |",
     );
+    s += if with_peer { " PyTorch eager p50 (ms) | ours / eager | torch.compile p50 (ms) | ours / compile |\n" } else { "\n" };
+    s += &"|---".repeat(if with_peer { 16 } else { 12 });
+    s += "|\n";
     for r in rows {
-        let peer = |mode: &str| -> (String, String) {
-            match r.peer.iter().find(|t| t.mode == mode).and_then(|t| t.p50_s) {
-                Some(t) => (format!("{:.2}", t * 1e3), format!("{:.2}", r.p50_s / t)),
-                None => ("–".into(), "–".into()),
-            }
-        };
-        let ((eager, eager_ratio), (compiled, compiled_ratio)) = (peer("eager"), peer("compile"));
         s += &format!(
-            "| {} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} | {:.1} | {eager} | {eager_ratio} | {compiled} | {compiled_ratio} |\n",
+            "| {} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} | {:.1} |",
             r.backend,
             r.preset,
             r.samples,
@@ -401,6 +453,15 @@ pub fn markdown(rows: &[BenchRow]) -> String {
             r.gflops_per_s,
             r.encoder_gflops_per_s
         );
+        if with_peer {
+            for mode in ["eager", "compile"] {
+                s += &match r.peer.iter().find(|t| t.mode == mode).and_then(|t| t.p50_s) {
+                    Some(t) => format!(" {:.2} | {:.2} |", t * 1e3, r.p50_s / t),
+                    None => " – | – |".to_string(),
+                };
+            }
+        }
+        s += "\n";
     }
     let mut listed = Vec::new();
     for r in rows {
@@ -433,5 +494,56 @@ mod tests {
         assert_eq!(quantile(&v, 0.99), 99.0);
         assert_eq!(quantile(&v, 1.0), 100.0);
         assert_eq!(quantile(&[3.0], 0.99), 3.0);
+    }
+
+    fn row(p50_s: f64, peer: Vec<PeerTiming>) -> BenchRow {
+        BenchRow {
+            backend: "cpu (2 threads)".into(),
+            real_gpu: false,
+            preset: "paper".into(),
+            samples: 5,
+            steps: 10,
+            iters: 3,
+            p50_s,
+            p99_s: 2.0 * p50_s,
+            max_s: 3.0 * p50_s,
+            encoder_p50_s: 0.75 * p50_s,
+            denoise_p50_s: 0.25 * p50_s,
+            flops: 1.7e10,
+            gflops_per_s: 1.7e10 / p50_s / 1e9,
+            encoder_gflops_per_s: 1.0,
+            dispatches: None,
+            host_p50_s: None,
+            peer,
+        }
+    }
+
+    /// The table has the peer's four columns only when a row has a peer run, every line as many
+    /// cells as the header, and our time over the peer's in the ratio columns.
+    #[test]
+    fn the_table_shows_the_peer_columns_only_with_a_peer() {
+        let cells = |line: &str| line.matches('|').count() - 1;
+        let alone = markdown(&[row(0.05, Vec::new())]);
+        let lines: Vec<&str> = alone.lines().collect();
+        assert_eq!(lines.len(), 3, "{alone}");
+        assert!(lines.iter().all(|l| cells(l) == 12), "{alone}");
+        assert!(!alone.contains("PyTorch"), "{alone}");
+        assert!(lines[2].contains("| 50.00 | 100.00 | 150.00 | 37.50 | 12.50 | 17.000 | 340.0 |"), "{alone}");
+
+        let timing = |mode: &str, p50_s: Option<f64>, error: Option<&str>| PeerTiming {
+            mode: mode.into(),
+            device: Some("cpu".into()),
+            p50_s,
+            p99_s: p50_s,
+            max_s: p50_s,
+            error: error.map(String::from),
+        };
+        let peer = vec![timing("eager", Some(0.2), None), timing("compile", None, Some("no compiler"))];
+        let both = markdown(&[row(0.05, peer.clone()), row(0.1, Vec::new())]);
+        let lines: Vec<&str> = both.lines().collect();
+        assert!(lines[..4].iter().all(|l| cells(l) == 16), "{both}");
+        assert!(lines[2].ends_with("| 200.00 | 0.25 | – | – |"), "{both}");
+        assert!(lines[3].ends_with("| – | – | – | – |"), "{both}");
+        assert_eq!(both.matches("failed: no compiler").count(), 1, "{both}");
     }
 }
