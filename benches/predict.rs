@@ -30,13 +30,17 @@ const WARMUP: usize = 2;
 
 /// The grid: the issue's, or what the environment variables say.
 fn grid() -> BenchOptions {
-    fn list(var: &str, default: &str) -> Vec<String> {
-        let value = std::env::var(var).unwrap_or_else(|_| default.to_string());
-        value.split(',').map(|v| v.trim().to_string()).filter(|v| !v.is_empty()).collect()
-    }
     fn fail(what: impl std::fmt::Display) -> ! {
         eprintln!("error: {what}");
         std::process::exit(2)
+    }
+    fn list(var: &str, default: &str) -> Vec<String> {
+        let value = std::env::var(var).unwrap_or_else(|_| default.to_string());
+        let list: Vec<String> = value.split(',').map(|v| v.trim().to_string()).collect();
+        if list.iter().any(String::is_empty) {
+            fail(format!("{var}: expected a comma-separated list with no empty entry, got `{value}`"));
+        }
+        list
     }
     fn numbers(var: &str, default: &str) -> Vec<usize> {
         (list(var, default).iter())
@@ -45,7 +49,7 @@ fn grid() -> BenchOptions {
     }
     let backends = list("TOPODIFFUSER_BENCH_BACKENDS", "cpu")
         .iter()
-        .map(|b| b.parse().unwrap_or_else(|e| fail(format!("TOPODIFFUSER_BENCH_BACKENDS: {e}"))))
+        .map(|b| b.parse().unwrap_or_else(|_| fail(format!("TOPODIFFUSER_BENCH_BACKENDS: expected auto, cpu or gpu, got `{b}`"))))
         .collect();
     let opts = BenchOptions {
         backends,
@@ -63,7 +67,10 @@ fn grid() -> BenchOptions {
         peer_device: Default::default(),
         peer_compile_samples: Vec::new(),
     };
-    opts.check().unwrap_or_else(|e| fail(format!("{e} (the TOPODIFFUSER_BENCH_* variables)")));
+    opts.check().unwrap_or_else(|e| match e {
+        topodiffuser::Error::Arg { name, what } => fail(format!("TOPODIFFUSER_BENCH_{}: {what}", name.to_uppercase())),
+        e => fail(e),
+    });
     opts
 }
 

@@ -68,7 +68,7 @@ impl BenchOptions {
             }
         }
         for preset in &self.presets {
-            let cfg = ModelConfig::preset(preset)?;
+            let cfg = ModelConfig::preset(preset).map_err(|e| e.for_arg("presets"))?;
             for &n in &self.steps {
                 crate::model::sampler::Schedule::new(&cfg.schedule).coefs(n)?;
             }
@@ -173,15 +173,43 @@ pub struct BenchRow {
     pub peer: Vec<PeerTiming>,
 }
 
-/// Runs `train/bench_peer.py` with `python` and parses its JSON line.
+/// The PyTorch peer's script.
+fn peer_script() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("train/bench_peer.py")
+}
+
+/// Whether `python` can run the peer on `opts.peer_device` (`bench_peer.py --check`: torch,
+/// safetensors and diffusers import, the device is there), before any configuration runs.
+fn check_peer(python: &Path, opts: &BenchOptions) -> Result<()> {
+    let refused = |why: String| {
+        crate::error::Error::arg("peer", format!("{} cannot run the PyTorch peer ({}): {why}", python.display(), peer_script().display()))
+    };
+    let out = (std::process::Command::new(python).arg(peer_script()))
+        .args(["--check", "--device", opts.peer_device.name()])
+        .output()
+        .map_err(|e| refused(e.to_string()))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    match stdout.lines().last().map(serde_json::from_str::<serde_json::Value>) {
+        Some(Ok(v)) if out.status.success() && v.get("torch").is_some() => Ok(()),
+        Some(Ok(v)) if v.get("error").is_some() => Err(refused(v["error"].as_str().unwrap_or_default().to_string())),
+        _ => {
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            Err(refused(stderr.lines().last().unwrap_or("no answer").to_string()))
+        }
+    }
+}
+
+/// Runs `train/bench_peer.py` with `python` and parses its JSON line. PyTorch gets as many
+/// threads as our rows (the pool's), and at least one warm-up whatever ours: its first call is its
+/// slowest.
 fn run_peer(python: &Path, weights: &Path, k: usize, n: usize, opts: &BenchOptions, mode: &str) -> PeerTiming {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("train/bench_peer.py");
     let out = std::process::Command::new(python)
-        .arg(&script)
+        .arg(peer_script())
         .arg("--weights")
         .arg(weights)
         .args(["--samples", &k.to_string(), "--steps", &n.to_string(), "--iters", &opts.iters.to_string()])
         .args(["--warmup", &opts.warmup.max(1).to_string(), "--mode", mode, "--device", opts.peer_device.name()])
+        .args(["--threads", &rayon::current_num_threads().to_string()])
         .output();
     let failed = |e: String| PeerTiming {
         mode: mode.into(),
@@ -360,6 +388,9 @@ const PEER_SETTLE: std::time::Duration = std::time::Duration::from_secs(3);
 /// split) run interleaved, prediction by prediction, then the peer once for all of them.
 pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
     opts.check()?;
+    if let Some(python) = &opts.peer {
+        check_peer(python, opts)?;
+    }
     let configs = opts.presets.len() * opts.samples.len() * opts.steps.len();
     let total = configs * opts.backends.iter().map(|&b| precisions(opts, b).len() * splits(opts, b).len()).sum::<usize>();
     let bar = crate::dataset::progress_bar(opts.progress, total as u64, "bench");

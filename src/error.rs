@@ -59,6 +59,15 @@ impl Error {
     pub fn arg(name: &'static str, what: impl Into<String>) -> Self {
         Error::Arg { name, what: what.into() }
     }
+
+    /// An [`Error::Arg`] under the name its caller knows the argument by (a list's `presets` for
+    /// the one preset it names, say); any other error as it is.
+    pub fn for_arg(self, name: &'static str) -> Self {
+        match self {
+            Error::Arg { what, .. } => Error::Arg { name, what },
+            other => other,
+        }
+    }
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -487,12 +487,52 @@ fn bench_and_dataset_refuse_empty_or_meaningless_settings() {
         (&["bench", "--peer-compile-samples", "5"], &["argument peer-compile-samples", "--peer-compile"]),
         (&["bench", "--peer-device", "cuda"], &["argument peer-device:", "--peer"]),
         (&["bench", "--peer", "python3", "--peer-device", "tpu"], &["argument peer-device:", "cpu or cuda", "`tpu`"]),
+        (&["bench", "--samples", "1,,5"], &["argument samples", "no empty entry", "`1,,5`"]),
+        (&["bench", "--presets", "compact,"], &["argument presets", "no empty entry"]),
+        // Named after the list's flag, not the one value's.
+        (&["bench", "--presets", "compact,huge"], &["argument presets", "`huge`"]),
+        (&["bench", "--backends", "cpu,tpu"], &["argument backends", "`tpu`"]),
         (&["dataset", "--out", "/nonexistent-dir/never", "--stride", "0"], &["stride", "at least 1"]),
     ] {
         let (ok, stdout, stderr) = run(args);
         assert!(stdout.is_empty(), "{args:?}: ran before refusing: {stdout}");
         fails_naming((ok, stderr), needles);
     }
+}
+
+/// What `bench` cannot finish with is refused before its first configuration runs: an output
+/// that cannot be written (a directory), and a PyTorch peer that cannot run (no such program,
+/// or one whose `bench_peer.py --check` answers with an error, as a Python without torch does).
+#[test]
+fn bench_refuses_an_unwritable_output_or_a_broken_peer_before_timing() {
+    let dir = tmp("bench-output-dir");
+    std::fs::create_dir_all(&dir).unwrap();
+    let fake = tmp("python-without-torch");
+    std::fs::write(&fake, "#!/bin/sh\necho '{\"error\": \"No module named torch (a test stand-in)\"}'\n").unwrap();
+    let mut perms = std::fs::metadata(&fake).unwrap().permissions();
+    std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
+    std::fs::set_permissions(&fake, perms).unwrap();
+    let small = ["bench", "--presets", "compact", "--samples", "1", "--steps", "1", "--iters", "1", "--warmup", "0"];
+    let dir_s = dir.to_str().unwrap();
+    let md = tmp("never-written.md");
+    for (extra, needles) in [
+        (vec!["--json", dir_s], vec!["bench-output-dir", "is a directory"]),
+        (
+            vec!["--markdown", md.to_str().unwrap(), "--peer", "/nonexistent-dir/python"],
+            vec!["argument peer", "/nonexistent-dir/python", "cannot run"],
+        ),
+        (vec!["--peer", fake.to_str().unwrap()], vec!["argument peer", "python-without-torch", "No module named torch (a test stand-in)"]),
+    ] {
+        let args: Vec<&str> = small.iter().copied().chain(extra.iter().copied()).collect();
+        let (ok, stdout, stderr) = run(&args);
+        assert!(stdout.is_empty(), "{extra:?}: timed before refusing: {stdout}");
+        fails_naming((ok, stderr), &needles);
+    }
+    assert!(!md.exists(), "the refused run left its markdown file behind");
+    // `predict` too checks its outputs before it predicts.
+    let png = tmp("never-drawn.png");
+    fails_naming(predict(&good(), weights(), &["--png", png.to_str().unwrap(), "--json", dir_s]), &["bench-output-dir", "is a directory"]);
+    assert!(!png.exists(), "the refused prediction left its figure behind");
 }
 
 #[test]

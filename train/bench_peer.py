@@ -2,7 +2,10 @@
 
 Usage: bench_peer.py --weights W.safetensors --samples K --steps N [--iters 20] [--warmup 2]
        [--mode eager|compile] [--threads 2] [--device cpu|cuda]
-Prints one JSON line: {"mode", "device", "samples", "steps", "iters", "p50_s", "p99_s", "max_s",
+       bench_peer.py --check [--device cpu|cuda]
+`--check` imports what a run needs (torch, safetensors, diffusers), checks the device and prints
+one JSON line, {"torch", "device"} or {"error"}: `topodiffuser bench --peer` runs it before its
+first configuration. Otherwise it prints one JSON line: {"mode", "device", "samples", "steps", "iters", "p50_s", "p99_s", "max_s",
 "encoder_p50_s"}. Eager runs train/model.py under torch.inference_mode with diffusers'
 DDPMScheduler, exactly like the goldens; `compile` wraps the encoder and the U-Net in
 torch.compile (reported as an error line if compilation fails on this machine). With `--device
@@ -47,17 +50,37 @@ def quantile(v, q):
     return s[min(len(s), max(1, math.ceil(q * len(s)))) - 1]
 
 
+def check(device: str):
+    """One JSON line: what a run on `device` would use, or why it cannot run."""
+    try:
+        import diffusers  # noqa: F401  (make_scheduler's, imported there on first use)
+        import safetensors  # noqa: F401
+    except ImportError as e:
+        print(json.dumps({"error": f"{e} (train/torch-venv.sh installs what the peer needs)"}))
+        return
+    if device == "cuda" and not torch.cuda.is_available():
+        print(json.dumps({"error": "torch sees no CUDA device"}))
+        return
+    print(json.dumps({"torch": torch.__version__, "device": device}))
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--weights", required=True)
-    ap.add_argument("--samples", type=int, required=True)
-    ap.add_argument("--steps", type=int, required=True)
+    ap.add_argument("--check", action="store_true")
+    ap.add_argument("--weights")
+    ap.add_argument("--samples", type=int)
+    ap.add_argument("--steps", type=int)
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--mode", choices=["eager", "compile"], default="eager")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     a = ap.parse_args()
+    if a.check:
+        check(a.device)
+        return
+    if a.weights is None or a.samples is None or a.steps is None:
+        ap.error("--weights, --samples and --steps are required (or --check)")
     torch.set_num_threads(a.threads)
     if a.device == "cuda" and not torch.cuda.is_available():
         print(json.dumps({"mode": a.mode, "device": a.device, "error": "torch sees no CUDA device"}))

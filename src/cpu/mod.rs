@@ -595,7 +595,7 @@ fn whole<'a>(plan: &Plan, bufs: &'a mut [Vec<f32>], placement: &Placement, arena
 
 impl Backend for CpuBackend {
     fn name(&self) -> String {
-        let mut name = format!("cpu ({} threads", self.threads);
+        let mut name = format!("cpu ({} thread{}", self.threads, if self.threads == 1 { "" } else { "s" });
         if self.options.denoiser_weights == Precision::F16 {
             name += ", f16 denoiser weights";
         }
