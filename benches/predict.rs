@@ -16,11 +16,12 @@
 //! configuration's p50, p99 and max over every prediction criterion timed (its warm-up's
 //! included, all after two untimed warm-ups of our own), the encoder/denoiser split, FLOPs per
 //! prediction and GFLOP/s: `topodiffuser bench`'s table, from the same code (`bench::Timings`).
-//! `cargo test` runs each benchmark once (criterion's test mode) to keep this file working.
+//! `cargo test` runs one prediction of each configuration, without criterion, to keep this file
+//! working (`cargo bench --bench predict -- --test` is criterion's own test mode).
 
 use std::time::{Duration, Instant};
 
-use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
+use criterion::{criterion_group, Criterion, SamplingMode};
 use topodiffuser::bench::{BenchOptions, Timings};
 use topodiffuser::weights::WeightSource;
 use topodiffuser::{BackendChoice, ModelConfig, Noise, PredictOptions, Prediction, Predictor};
@@ -40,12 +41,21 @@ fn grid() -> BenchOptions {
         if list.iter().any(String::is_empty) {
             fail(format!("{var}: expected a comma-separated list with no empty entry, got `{value}`"));
         }
+        once_each(var, &list);
         list
     }
+    // Criterion refuses two benchmarks of one name.
+    fn once_each<T: PartialEq + std::fmt::Display>(var: &str, values: &[T]) {
+        if let Some(v) = values.iter().enumerate().find_map(|(i, v)| values[..i].contains(v).then_some(v)) {
+            fail(format!("{var}: {v} is listed twice"));
+        }
+    }
     fn numbers(var: &str, default: &str) -> Vec<usize> {
-        (list(var, default).iter())
+        let numbers: Vec<usize> = (list(var, default).iter())
             .map(|v| v.parse().unwrap_or_else(|_| fail(format!("{var}: expected comma-separated whole numbers, got `{v}`"))))
-            .collect()
+            .collect();
+        once_each(var, &numbers);
+        numbers
     }
     let backends = list("TOPODIFFUSER_BENCH_BACKENDS", "cpu")
         .iter()
@@ -59,6 +69,8 @@ fn grid() -> BenchOptions {
         denoiser_weights: vec![Default::default()],
         encoder_convs: Default::default(),
         denoise_splits: vec![Default::default()],
+        // `bench::run`'s counts, unused here (criterion decides how many predictions it times);
+        // `check` asks for at least one timed prediction.
         warmup: WARMUP,
         iters: 1,
         progress: false,
@@ -74,47 +86,77 @@ fn grid() -> BenchOptions {
     opts
 }
 
+/// The grid's configurations in order: backend, preset, K, steps.
+fn configurations(opts: &BenchOptions) -> Vec<(BackendChoice, &str, usize, usize)> {
+    let mut all = Vec::new();
+    for &backend in &opts.backends {
+        for preset in &opts.presets {
+            for &k in &opts.samples {
+                for &n in &opts.steps {
+                    all.push((backend, preset.as_str(), k, n));
+                }
+            }
+        }
+    }
+    all
+}
+
+/// The predictor of the configuration at hand and its raster, built when first asked for and
+/// kept while the backend and preset stay the same: a filter or `--list` builds nothing.
+struct Predictors {
+    max_k: usize,
+    current: Option<(BackendChoice, String, Predictor, Vec<f32>)>,
+}
+
+impl Predictors {
+    fn get(&mut self, backend: BackendChoice, preset: &str) -> (&mut Predictor, &[f32]) {
+        if !matches!(&self.current, Some((b, p, ..)) if *b == backend && p == preset) {
+            let cfg = ModelConfig::preset(preset).expect("checked by BenchOptions::check");
+            let p = Predictor::from_source(cfg.clone(), &WeightSource::init(0), false, backend, self.max_k).unwrap_or_else(|e| {
+                eprintln!("error: {backend} predictor of the {preset} preset: {e}");
+                std::process::exit(2)
+            });
+            let bev = topodiffuser::bev::synthetic(0, cfg.bev.height, cfg.bev.width);
+            self.current = Some((backend, preset.to_string(), p, bev));
+        }
+        let (_, _, p, bev) = self.current.as_mut().expect("built above");
+        (p, bev)
+    }
+}
+
 fn full_prediction(c: &mut Criterion) {
     let opts = grid();
-    let max_k = opts.samples.iter().copied().max().unwrap_or(1);
+    let mut predictors = Predictors { max_k: opts.samples.iter().copied().max().unwrap_or(1), current: None };
     let mut rows = Vec::new();
     let mut group = c.benchmark_group("predict");
     // Each sample is the same number of whole predictions: their spread is the latency's.
     group.sampling_mode(SamplingMode::Flat);
-    for &backend in &opts.backends {
-        for preset in &opts.presets {
-            let cfg = ModelConfig::preset(preset).expect("checked by BenchOptions::check");
-            // Built when the first of its benchmarks runs: a filter or `--list` builds nothing.
-            let mut built: Option<(Predictor, Vec<f32>)> = None;
-            for &k in &opts.samples {
-                for &n in &opts.steps {
-                    let o = PredictOptions { samples: k, steps: n, noise: Noise::Seeded(0) };
-                    let (mut out, mut timings, mut warm) = (Prediction::default(), Timings::default(), false);
-                    group.bench_function(format!("{backend}/{preset}/K={k}/{n} steps"), |b| {
-                        let (p, bev) = built.get_or_insert_with(|| build(&cfg, backend, max_k));
-                        if !warm {
-                            for _ in 0..WARMUP {
-                                p.predict_into(bev, &o, &mut out).expect("a warm-up prediction");
-                            }
-                            warm = true;
-                        }
-                        b.iter_custom(|iters| {
-                            let mut sum = Duration::ZERO;
-                            for _ in 0..iters {
-                                let start = Instant::now();
-                                p.predict_into(bev, &o, &mut out).expect("a timed prediction");
-                                let took = start.elapsed();
-                                timings.push(took.as_secs_f64(), &out);
-                                sum += took;
-                            }
-                            sum
-                        })
-                    });
-                    if let Some((p, _)) = built.as_ref().filter(|_| !timings.is_empty()) {
-                        rows.push(timings.row(p, preset, k, n));
-                    }
+    for (backend, preset, k, n) in configurations(&opts) {
+        let o = PredictOptions { samples: k, steps: n, noise: Noise::Seeded(0) };
+        let (mut out, mut timings, mut warm) = (Prediction::default(), Timings::default(), false);
+        group.bench_function(format!("{backend}/{preset}/K={k}/{n} steps"), |b| {
+            let (p, bev) = predictors.get(backend, preset);
+            if !warm {
+                for _ in 0..WARMUP {
+                    p.predict_into(bev, &o, &mut out).expect("a warm-up prediction");
                 }
+                warm = true;
             }
+            b.iter_custom(|iters| {
+                let mut sum = Duration::ZERO;
+                for _ in 0..iters {
+                    let start = Instant::now();
+                    p.predict_into(bev, &o, &mut out).expect("a timed prediction");
+                    let took = start.elapsed();
+                    timings.push(took.as_secs_f64(), &out);
+                    sum += took;
+                }
+                sum
+            })
+        });
+        // Criterion skipped it (a filter, `--list`) if it timed nothing.
+        if !timings.is_empty() {
+            rows.push(timings.row(predictors.get(backend, preset).0, preset, k, n));
         }
     }
     group.finish();
@@ -123,13 +165,26 @@ fn full_prediction(c: &mut Criterion) {
     }
 }
 
-/// `backend`'s predictor of `cfg` on seeded random weights, for up to `max_k` rows, and a raster.
-fn build(cfg: &ModelConfig, backend: BackendChoice, max_k: usize) -> (Predictor, Vec<f32>) {
-    let p = Predictor::from_source(cfg.clone(), &WeightSource::init(0), false, backend, max_k).unwrap_or_else(|e| {
-        eprintln!("error: {backend} predictor of the {} preset: {e}", cfg.name);
-        std::process::exit(2)
-    });
-    (p, topodiffuser::bev::synthetic(0, cfg.bev.height, cfg.bev.width))
+/// Under `cargo test`: one prediction of each configuration, and the table, without criterion,
+/// whose command line refuses some of libtest's flags (`--test-threads`) that `cargo test --
+/// ...` passes to every test binary.
+fn smoke() {
+    let opts = grid();
+    let mut predictors = Predictors { max_k: opts.samples.iter().copied().max().unwrap_or(1), current: None };
+    let mut rows = Vec::new();
+    for (backend, preset, k, n) in configurations(&opts) {
+        let (p, bev) = predictors.get(backend, preset);
+        let (o, mut out, mut timings) =
+            (PredictOptions { samples: k, steps: n, noise: Noise::Seeded(0) }, Prediction::default(), Timings::default());
+        let start = Instant::now();
+        p.predict_into(bev, &o, &mut out).expect("a prediction");
+        timings.push(start.elapsed().as_secs_f64(), &out);
+        rows.push(timings.row(p, preset, k, n));
+    }
+    println!(
+        "One prediction of each configuration (`cargo bench --bench predict` times them):\n\n{}",
+        topodiffuser::bench::markdown(&rows)
+    );
 }
 
 criterion_group! {
@@ -139,4 +194,14 @@ criterion_group! {
     config = Criterion::default().sample_size(10).warm_up_time(Duration::from_secs(2)).measurement_time(Duration::from_secs(10));
     targets = full_prediction
 }
-criterion_main!(benches);
+
+/// `cargo bench` passes `--bench`: criterion, as `criterion_main!` would run it. Without it this
+/// is `cargo test` (or `cargo test --benches`), and only checks that every configuration runs.
+fn main() {
+    if std::env::args().skip(1).any(|a| a == "--bench") {
+        benches();
+        Criterion::default().configure_from_args().final_summary();
+    } else {
+        smoke();
+    }
+}

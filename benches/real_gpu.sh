@@ -134,13 +134,17 @@ run() {
     mkdir -p "$OUT"
     : > "$W/summary.txt"
     if [ -f "$ARCHIVE" ]; then
-        tar -C "$W/.." -xJf "$ARCHIVE" --transform "s,^device,$(basename "$W")-bin," && dev="$W-bin"
+        tar -C "$W/.." -xJf "$ARCHIVE" --transform "s,^device,$(basename "$W")-bin," && dev="$W-bin" ||
+            { echo "cannot unpack $ARCHIVE" | tee -a "$W/summary.txt"; pack; exit 1; }
     else
         dev=target/device
     fi
     environment > "$W/environment.txt" 2>&1
     tee -a "$W/summary.txt" < "$W/environment.txt"
-    if [ "$(cat "$dev/sources" 2> /dev/null)" != "$(sources_hash)" ]; then
+    if [ ! -f "$dev/sources" ]; then
+        echo "WARNING: the binaries carry no record of their sources (built before the record): they may be older than this tree" |
+            tee -a "$W/summary.txt"
+    elif [ "$(cat "$dev/sources")" != "$(sources_hash)" ]; then
         echo "WARNING: the binaries were built from other sources than this tree's (run benches/real_gpu.sh build again)" |
             tee -a "$W/summary.txt"
     fi

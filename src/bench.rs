@@ -188,13 +188,16 @@ fn check_peer(python: &Path, opts: &BenchOptions) -> Result<()> {
         .args(["--check", "--device", opts.peer_device.name()])
         .output()
         .map_err(|e| refused(e.to_string()))?;
+    // Its answer is the last JSON line (a library may print before it).
     let stdout = String::from_utf8_lossy(&out.stdout);
-    match stdout.lines().last().map(serde_json::from_str::<serde_json::Value>) {
-        Some(Ok(v)) if out.status.success() && v.get("torch").is_some() => Ok(()),
-        Some(Ok(v)) if v.get("error").is_some() => Err(refused(v["error"].as_str().unwrap_or_default().to_string())),
+    let answer = stdout.lines().rev().find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok().filter(|v| v.is_object()));
+    match answer {
+        Some(v) if out.status.success() && v.get("torch").is_some() => Ok(()),
+        Some(v) if v.get("error").is_some() => Err(refused(v["error"].as_str().unwrap_or_default().to_string())),
         _ => {
             let stderr = String::from_utf8_lossy(&out.stderr);
-            Err(refused(stderr.lines().last().unwrap_or("no answer").to_string()))
+            let last = stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("nothing on stderr");
+            Err(refused(format!("no answer ({}): {last}", out.status)))
         }
     }
 }
@@ -433,7 +436,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<BenchRow>> {
                         for t in peer.iter().filter(|t| t.error.is_some()) {
                             bar.suspend(|| {
                                 eprintln!(
-                                    "warning: PyTorch {} peer, {preset}, K = {k}, {n} steps: {}",
+                                    "warning: PyTorch {} peer, {preset}, K = {k}, steps = {n}: {}",
                                     t.mode,
                                     t.error.as_deref().unwrap_or_default()
                                 )
@@ -498,7 +501,7 @@ pub fn markdown(rows: &[BenchRow]) -> String {
     for r in rows {
         for t in r.peer.iter().filter(|t| t.error.is_some()) {
             let line = format!(
-                "\nPyTorch {} peer, {}, K = {}, {} steps, failed: {}\n",
+                "\nPyTorch {} peer, {}, K = {}, steps = {}, failed: {}\n",
                 t.mode,
                 r.preset,
                 r.samples,

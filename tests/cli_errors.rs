@@ -500,19 +500,27 @@ fn bench_and_dataset_refuse_empty_or_meaningless_settings() {
     }
 }
 
+/// An executable shell script at `tmp(name)`: a stand-in for a Python the peer is run with.
+fn stand_in(name: &str, script: &str) -> PathBuf {
+    let path = tmp(name);
+    std::fs::write(&path, format!("#!/bin/sh\n{script}\n")).unwrap();
+    let mut perms = std::fs::metadata(&path).unwrap().permissions();
+    std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
+    std::fs::set_permissions(&path, perms).unwrap();
+    path
+}
+
+const SMALL_BENCH: [&str; 11] = ["bench", "--presets", "compact", "--samples", "1", "--steps", "1", "--iters", "1", "--warmup", "0"];
+
 /// What `bench` cannot finish with is refused before its first configuration runs: an output
 /// that cannot be written (a directory), and a PyTorch peer that cannot run (no such program,
-/// or one whose `bench_peer.py --check` answers with an error, as a Python without torch does).
+/// or one whose `bench_peer.py --check` answers with an error, as one without diffusers does).
+/// `predict` too checks its outputs before it writes the first of them.
 #[test]
 fn bench_refuses_an_unwritable_output_or_a_broken_peer_before_timing() {
     let dir = tmp("bench-output-dir");
     std::fs::create_dir_all(&dir).unwrap();
-    let fake = tmp("python-without-torch");
-    std::fs::write(&fake, "#!/bin/sh\necho '{\"error\": \"No module named torch (a test stand-in)\"}'\n").unwrap();
-    let mut perms = std::fs::metadata(&fake).unwrap().permissions();
-    std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
-    std::fs::set_permissions(&fake, perms).unwrap();
-    let small = ["bench", "--presets", "compact", "--samples", "1", "--steps", "1", "--iters", "1", "--warmup", "0"];
+    let broken = stand_in("python-without-diffusers", r#"echo '{"error": "No module named diffusers (a test stand-in)"}'"#);
     let dir_s = dir.to_str().unwrap();
     let md = tmp("never-written.md");
     for (extra, needles) in [
@@ -521,18 +529,59 @@ fn bench_refuses_an_unwritable_output_or_a_broken_peer_before_timing() {
             vec!["--markdown", md.to_str().unwrap(), "--peer", "/nonexistent-dir/python"],
             vec!["argument peer", "/nonexistent-dir/python", "cannot run"],
         ),
-        (vec!["--peer", fake.to_str().unwrap()], vec!["argument peer", "python-without-torch", "No module named torch (a test stand-in)"]),
+        (
+            vec!["--peer", broken.to_str().unwrap()],
+            vec!["argument peer", "python-without-diffusers", "No module named diffusers (a test stand-in)"],
+        ),
     ] {
-        let args: Vec<&str> = small.iter().copied().chain(extra.iter().copied()).collect();
+        let args: Vec<&str> = SMALL_BENCH.iter().copied().chain(extra.iter().copied()).collect();
         let (ok, stdout, stderr) = run(&args);
         assert!(stdout.is_empty(), "{extra:?}: timed before refusing: {stdout}");
         fails_naming((ok, stderr), &needles);
     }
     assert!(!md.exists(), "the refused run left its markdown file behind");
-    // `predict` too checks its outputs before it predicts.
-    let png = tmp("never-drawn.png");
-    fails_naming(predict(&good(), weights(), &["--png", png.to_str().unwrap(), "--json", dir_s]), &["bench-output-dir", "is a directory"]);
-    assert!(!png.exists(), "the refused prediction left its figure behind");
+    // The JSON is written before the figure: a figure path that is a directory is refused
+    // before either, and before the prediction's printout.
+    let (figure_dir, json) = (tmp("a-directory.png"), tmp("never-written.json"));
+    std::fs::create_dir_all(&figure_dir).unwrap();
+    let out =
+        predict_command(&good(), weights(), &["--json", json.to_str().unwrap(), "--png", figure_dir.to_str().unwrap()]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.is_empty(), "predicted before refusing: {stdout}");
+    fails_naming((out.status.success(), String::from_utf8_lossy(&out.stderr).to_string()), &["a-directory.png", "is a directory"]);
+    assert!(!json.exists(), "the refused prediction wrote its JSON");
+}
+
+/// A peer that can run is timed with as many threads as our rows (here one, by
+/// `RAYON_NUM_THREADS`), and the table gains its columns: its p50 and our time over it.
+#[test]
+fn bench_gives_the_peer_our_thread_count_and_shows_its_columns() {
+    let args_file = tmp("peer-args.txt");
+    std::fs::remove_file(&args_file).ok();
+    let peer = stand_in(
+        "python-stand-in",
+        &format!(
+            r#"case "$*" in
+  *--check*) echo 'torch 0.0 prints a line first'; echo '{{"torch": "0.0", "device": "cpu"}}' ;;
+  *) echo "$*" >> '{}'; echo '{{"mode": "eager", "device": "cpu", "p50_s": 0.5, "p99_s": 0.5, "max_s": 0.5}}' ;;
+esac"#,
+            args_file.display()
+        ),
+    );
+    let out = Command::new(BIN).args(SMALL_BENCH).arg("--peer").arg(&peer).env("RAYON_NUM_THREADS", "1").output().unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{stderr}");
+    let peer_args = std::fs::read_to_string(&args_file).unwrap();
+    assert_eq!(peer_args.lines().count(), 1, "one peer run (eager) for one configuration: {peer_args}");
+    assert!(peer_args.contains("--threads 1 ") || peer_args.trim_end().ends_with("--threads 1"), "{peer_args}");
+    assert!(peer_args.contains("--samples 1 --steps 1"), "{peer_args}");
+    let header = stdout.lines().find(|l| l.starts_with("| backend")).expect("a table");
+    assert!(header.contains("PyTorch eager p50 (ms) | ours / eager"), "{header}");
+    let row = stdout.lines().find(|l| l.starts_with("| cpu (1 thread)")).unwrap_or_else(|| panic!("no one-thread row: {stdout}"));
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    let (ours_ms, peer_ms, ratio): (f64, f64, f64) = (cells[5].parse().unwrap(), cells[13].parse().unwrap(), cells[14].parse().unwrap());
+    assert_eq!(peer_ms, 500.0, "{row}");
+    assert!((ratio - ours_ms / peer_ms).abs() < 0.006, "ours / eager is {ratio}, ours {ours_ms} ms: {row}");
 }
 
 #[test]

@@ -3,10 +3,10 @@
 Usage: bench_peer.py --weights W.safetensors --samples K --steps N [--iters 20] [--warmup 2]
        [--mode eager|compile] [--threads 2] [--device cpu|cuda]
        bench_peer.py --check [--device cpu|cuda]
-`--check` imports what a run needs (torch, safetensors, diffusers), checks the device and prints
-one JSON line, {"torch", "device"} or {"error"}: `topodiffuser bench --peer` runs it before its
-first configuration. Otherwise it prints one JSON line: {"mode", "device", "samples", "steps", "iters", "p50_s", "p99_s", "max_s",
-"encoder_p50_s"}. Eager runs train/model.py under torch.inference_mode with diffusers'
+`--check` imports what a run needs (torch, numpy, safetensors, diffusers), checks the device and
+prints one JSON line, {"torch", "device"} or {"error"}: `topodiffuser bench --peer` runs it
+before its first configuration. Otherwise it prints one JSON line: {"mode", "device", "samples",
+"steps", "iters", "p50_s", "p99_s", "max_s", "encoder_p50_s"}. Eager runs train/model.py under torch.inference_mode with diffusers'
 DDPMScheduler, exactly like the goldens; `compile` wraps the encoder and the U-Net in
 torch.compile (reported as an error line if compilation fails on this machine). With `--device
 cuda` the network, its inputs and the noise live on the GPU, and each timed span ends with
@@ -20,12 +20,17 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-import init_weights  # noqa: E402
-import model as M  # noqa: E402
+try:
+    import torch
+
+    import init_weights
+    import model as M
+except ImportError as e:  # `--check` reports it; a run stops on it
+    MISSING = e
+else:
+    MISSING = None
 
 
 def load_weights(path: Path):
@@ -53,6 +58,8 @@ def quantile(v, q):
 def check(device: str):
     """One JSON line: what a run on `device` would use, or why it cannot run."""
     try:
+        if MISSING is not None:
+            raise MISSING
         import diffusers  # noqa: F401  (make_scheduler's, imported there on first use)
         import safetensors  # noqa: F401
     except ImportError as e:
@@ -81,6 +88,8 @@ def main():
         return
     if a.weights is None or a.samples is None or a.steps is None:
         ap.error("--weights, --samples and --steps are required (or --check)")
+    if MISSING is not None:
+        raise MISSING
     torch.set_num_threads(a.threads)
     if a.device == "cuda" and not torch.cuda.is_available():
         print(json.dumps({"mode": a.mode, "device": a.device, "error": "torch sees no CUDA device"}))

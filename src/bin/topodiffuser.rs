@@ -402,9 +402,6 @@ fn predict(a: PredictArgs) -> Result<()> {
     if let Some(path) = &a.png {
         png_path(path)?;
     }
-    for path in [&a.json, &a.png].into_iter().flatten() {
-        ensure_writable(path)?;
-    }
     let mut predictor = Predictor::load_with(&a.weights, a.preset.as_deref(), backend, a.sampling.samples, a.sampling.cpu_options()?)?;
     say_gpu_fallback(&predictor);
     let cfg = predictor.config().clone();
@@ -420,6 +417,10 @@ fn predict(a: PredictArgs) -> Result<()> {
         None => Noise::Seeded(a.sampling.seed),
     };
     let opts = PredictOptions { samples: a.sampling.samples, steps: a.sampling.steps, noise };
+    // After every input was read and checked, so that a refused one creates no output folder.
+    for path in [&a.json, &a.png].into_iter().flatten() {
+        ensure_writable(path)?;
+    }
     let out = predictor.predict(&bev, &opts)?;
 
     let label = if predictor.trained() { "trained" } else { "UNTRAINED (random-initialised weights: these are not predictions)" };
@@ -662,9 +663,6 @@ fn bench(a: BenchArgs) -> Result<()> {
         return Err(Error::arg("peer-device", "chooses where the PyTorch peer runs: give --peer as well"));
     }
     let peer_device = a.peer_device.as_deref().map(str::parse).transpose()?.unwrap_or_default();
-    for path in [&a.json, &a.markdown].into_iter().flatten() {
-        ensure_writable(path)?;
-    }
     let opts = topodiffuser::bench::BenchOptions {
         backends: (nonempty_list(&a.backends, "backends")?.iter())
             .map(|b| b.parse().map_err(|e: Error| e.for_arg("backends")))
@@ -691,6 +689,11 @@ fn bench(a: BenchArgs) -> Result<()> {
             .transpose()?
             .unwrap_or_default(),
     };
+    // The options first, so that a refused run creates no folder for its outputs.
+    opts.check()?;
+    for path in [&a.json, &a.markdown].into_iter().flatten() {
+        ensure_writable(path)?;
+    }
     let rows = topodiffuser::bench::run(&opts)?;
     let table = topodiffuser::bench::markdown(&rows);
     say!("{table}");
@@ -769,9 +772,6 @@ fn eval(a: EvalArgs) -> Result<()> {
     if a.max_scenes == Some(0) {
         return Err(Error::arg("max-scenes", "expected at least 1 scene per sequence"));
     }
-    if let Some(path) = &a.json {
-        ensure_writable(path)?;
-    }
     for &k in &samples_grid {
         topodiffuser::predictor::check_samples(k).map_err(|e| e.for_arg("ablate-samples"))?;
     }
@@ -800,6 +800,9 @@ fn eval(a: EvalArgs) -> Result<()> {
     let mut mtp = a.mtp.as_deref().map(|w| Predictor::load(w, None, backend, a.sampling.samples)).transpose()?;
     if let Some(m) = &mtp {
         m.check(a.sampling.samples, a.sampling.steps).map_err(|e| e.for_arg("mtp"))?;
+    }
+    if let Some(path) = &a.json {
+        ensure_writable(path)?;
     }
     let rows = topodiffuser::eval::evaluate(&mut predictor, mtp.as_mut(), &data, &opts)?;
     sayln!(
@@ -834,9 +837,11 @@ fn ensure_writable(path: &Path) -> Result<()> {
     if path.is_dir() {
         return Err(Error::input(path, "is a directory: expected a file name to write"));
     }
-    let existed = path.exists();
-    std::fs::OpenOptions::new().append(true).create(true).open(path).map_err(|e| Error::io(path, e))?;
-    if !existed {
+    if path.exists() {
+        std::fs::OpenOptions::new().append(true).open(path).map_err(|e| Error::io(path, e))?;
+    } else if std::fs::symlink_metadata(path).is_err() {
+        // Nothing there, not even a dangling link (whose target a probe would create).
+        std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(|e| Error::io(path, e))?;
         std::fs::remove_file(path).map_err(|e| Error::io(path, e))?;
     }
     Ok(())
