@@ -178,8 +178,8 @@ fn peer_script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("train/bench_peer.py")
 }
 
-/// Whether `python` can run the peer on `opts.peer_device` (`bench_peer.py --check`: torch,
-/// safetensors and diffusers import, the device is there), before any configuration runs.
+/// Refuses a `python` that cannot run the peer on `opts.peer_device` (`bench_peer.py --check`:
+/// what a run imports, and the device), before any configuration runs.
 fn check_peer(python: &Path, opts: &BenchOptions) -> Result<()> {
     let refused = |why: String| {
         crate::error::Error::arg("peer", format!("{} cannot run the PyTorch peer ({}): {why}", python.display(), peer_script().display()))
