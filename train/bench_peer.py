@@ -6,11 +6,11 @@ Usage: bench_peer.py --weights W.safetensors --samples K --steps N [--iters 20] 
 `--check` imports what a run needs (torch, numpy, safetensors, diffusers), checks the device and
 prints one JSON line, {"torch", "device"} or {"error"}: `topodiffuser bench --peer` runs it
 before its first configuration. Otherwise it prints one JSON line: {"mode", "device", "samples",
-"steps", "iters", "p50_s", "p99_s", "max_s", "encoder_p50_s"}. Eager runs train/model.py under torch.inference_mode with diffusers'
-DDPMScheduler, exactly like the goldens; `compile` wraps the encoder and the U-Net in
-torch.compile (reported as an error line if compilation fails on this machine). With `--device
-cuda` the network, its inputs and the noise live on the GPU, and each timed span ends with
-torch.cuda.synchronize(), so it holds the GPU's work and not only its launch.
+"steps", "iters", "p50_s", "p99_s", "max_s", "encoder_p50_s"}. Eager runs train/model.py under
+torch.inference_mode with diffusers' DDPMScheduler, exactly like the goldens; `compile` wraps the
+encoder and the U-Net in torch.compile (reported as an error line if compilation fails on this
+machine). With `--device cuda` the network, its inputs and the noise live on the GPU, and each
+timed span ends with torch.cuda.synchronize(), so it holds the GPU's work and not only its launch.
 """
 
 import argparse
