@@ -140,6 +140,13 @@ fn finite(values: &[f32], what: &str) -> Result<()> {
     }
 }
 
+/// Refuses a non-finite output of the encoder, which both heads share: checked before the head's
+/// own outputs, so that the error names the first part of the network that overflowed.
+fn encoder_finite(raw: &RawPrediction) -> Result<()> {
+    finite(&raw.road_map, "road map (the encoder's segmentation head)")?;
+    finite(&raw.cond, "condition c (the encoder's output)")
+}
+
 /// `[K, T, 2]` f32 → the K trajectories of T waypoints in `out`, its vectors reused: those a
 /// smaller K leaves over wait in `spare` for a larger one.
 fn waypoints(flat: &[f32], t: usize, out: &mut Vec<Vec<[f64; 2]>>, spare: &mut Vec<Vec<[f64; 2]>>) {
@@ -358,8 +365,7 @@ impl Predictor {
         // In the order the network computes them, so the error names the first part that
         // overflowed: the sampler's clipping of x̂₀ would turn an infinite ε̂ into a finite,
         // plausible-looking trajectory.
-        finite(&raw.road_map, "road map (the encoder's segmentation head)")?;
-        finite(&raw.cond, "condition c (the encoder's output)")?;
+        encoder_finite(raw)?;
         // ε̂ estimates standard-normal noise: one past the supplied noise's bound is the weights'
         // doing, and would be clipped away as silently as an infinite one.
         let eps_bound = crate::noise::MAX_ABS;
@@ -391,8 +397,7 @@ impl Predictor {
         let req = Request { samples: modes, coefs: &[], noise: &Noise::Seeded(0) };
         let raw = &mut self.raw;
         self.backend.predict(&self.plan, bev, &req, raw)?;
-        finite(&raw.road_map, "road map (the encoder's segmentation head)")?;
-        finite(&raw.cond, "condition c (the encoder's output)")?;
+        encoder_finite(raw)?;
         finite(&raw.trajectories, "trajectories")?;
         let logits = raw.mode_logits.as_deref().ok_or_else(|| Error::Internal("the executor returned no mode logits".into()))?;
         finite(logits, "mode logits")?;
