@@ -241,8 +241,10 @@ pub fn prediction_flops(plan: &Plan, samples: usize, steps: usize) -> f64 {
 
 /// This machine's f32 peak in GFLOP/s, measured: every thread of the pool runs independent
 /// AVX-512 FMA chains at once (12 zmm accumulators, enough to cover the FMA latency on two
-/// ports) for ≈ 60 ms (3·10⁷ iterations); peak = threads × FMAs × 16 lanes × 2 FLOP / wall time. `None`
-/// without AVX-512F.
+/// ports) for ≈ 60 ms (3·10⁷ iterations); peak = threads × FMAs × 16 lanes × 2 FLOP / wall time,
+/// the best of [`PEAK_TRIALS`] such trials after one warm-up. A peak is what the machine can do:
+/// a trial in which another process holds one of the cores takes up to twice as long, and
+/// measures the host's load instead. `None` without AVX-512F.
 pub fn fma_peak_gflops() -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
@@ -253,16 +255,23 @@ pub fn fma_peak_gflops() -> Option<f64> {
         // SAFETY: AVX-512F is present (checked above).
         let run = || unsafe { fma_loop(ITERS) };
         std::hint::black_box(rayon::broadcast(|_| run())); // warm up the clocks
-        let t = Instant::now();
-        let sums = std::hint::black_box(rayon::broadcast(|_| run()));
-        let secs = t.elapsed().as_secs_f64();
-        Some(sums.len() as f64 * (ITERS * FMA_CHAINS as u64 * 16 * 2) as f64 / secs / 1e9)
+        let secs = (0..PEAK_TRIALS)
+            .map(|_| {
+                let t = Instant::now();
+                std::hint::black_box(rayon::broadcast(|_| run()));
+                t.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min);
+        Some(rayon::current_num_threads() as f64 * (ITERS * FMA_CHAINS as u64 * 16 * 2) as f64 / secs / 1e9)
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         None
     }
 }
+
+/// Timed trials of [`fma_peak_gflops`], of which it keeps the fastest.
+pub const PEAK_TRIALS: usize = 5;
 
 /// Independent accumulators of [`fma_loop`].
 const FMA_CHAINS: usize = 12;
