@@ -694,8 +694,8 @@ fn bench(a: BenchArgs) -> Result<()> {
     for path in [&a.json, &a.markdown].into_iter().flatten() {
         ensure_writable(path)?;
     }
-    // The peak before the first configuration, as the table's header says: after the run it
-    // would share the cores with whatever the last peer process left behind.
+    // The peak before the first configuration, as the table's header says (measured after the
+    // last one, one reading came out at half of the same hour's others).
     let peak = a.markdown.as_ref().map(|_| topodiffuser::bench::fma_peak_gflops());
     let rows = topodiffuser::bench::run(&opts)?;
     let table = topodiffuser::bench::markdown(&rows);
@@ -720,9 +720,9 @@ fn bench(a: BenchArgs) -> Result<()> {
              `--denoise-split`, pin how the two cores share the denoising loop; a configuration's rows share one peer \
              run).\n\n\
              {gpu}\n\n\
-             f32 peak of this machine: {peak} before the first configuration (`bench::fma_peak_gflops`: every thread \
-             runs independent AVX-512 FMA chains; threads × FMAs × 16 lanes × 2 FLOP / time, the best of {trials} \
-             trials). `encoder GFLOP/s` is the encoder's FLOPs over its median time.\n\n{table}",
+             f32 peak of this machine: {peak} (`bench::fma_peak_gflops`: every thread runs independent AVX-512 FMA \
+             chains; threads × FMAs × 16 lanes × 2 FLOP / time, the best of {trials} trials). `encoder GFLOP/s` is the \
+             encoder's FLOPs over its median time.\n\n{table}",
             std::env::args().skip(2).collect::<Vec<_>>().join(" "),
             threads(rayon::current_num_threads()),
             a.warmup,
@@ -745,7 +745,9 @@ fn bench(a: BenchArgs) -> Result<()> {
             } else {
                 "**Real GPU: not measured on a real GPU.** `gpu` rows, if any, ran on the software adapter named in the row."
             },
-            peak = peak.flatten().map_or("not measured (no AVX-512F)".to_string(), |g| format!("**{g:.0} GFLOP/s** measured")),
+            peak = peak.flatten().map_or("not measured (no AVX-512F)".to_string(), |g| format!(
+                "**{g:.0} GFLOP/s** measured before the first configuration"
+            )),
             trials = topodiffuser::bench::PEAK_TRIALS,
         );
         write_file(p, doc.as_bytes())?;

@@ -10,9 +10,10 @@
 //! [`team_max_rows`] rows (where a step is bound by streaming the weights, which the row split
 //! makes both threads read in full) two threads instead run the loop as a team (`team.rs`): the
 //! U-Net's 128- and 256-channel convolutions split their output channels, the members meeting at
-//! a barrier around them (spinning, then asleep), and the rest runs by rows. The team runs on two
-//! workers of its own, started at load and idle between predictions; when a member keeps
-//! losing its core, the team hands the prediction's remaining steps to the row split.
+//! a barrier around them (spinning, then asleep), and the rest runs by rows. A prediction runs
+//! whole on the executor's own pool of workers, started at load and idle between predictions,
+//! so a team starts on two workers that have just run the encoder; when a member keeps losing
+//! its core, the team hands the prediction's remaining steps to the row split.
 //! [`CpuOptions::denoise_split`] pins either way.
 //!
 //! Allocation: everything a prediction uses is allocated at load or, for its slot vectors
@@ -276,9 +277,12 @@ pub struct CpuBackend {
     row_lens: Vec<usize>,
     max_rows: usize,
     threads: usize,
-    /// The two workers a denoising team runs on ([`team`]), started at load where a team
-    /// can run (two or more threads, a split that allows it), idle between predictions.
-    team: Option<rayon::ThreadPool>,
+    /// This executor's own `threads` workers (two or more threads), started at load and idle
+    /// between predictions; a prediction runs on them whole, from the encoder to the final ops,
+    /// so that a denoising team ([`team`]) starts on two workers that are awake, each on its own
+    /// core. `None` with one thread, or if the workers could not be started: the prediction
+    /// then runs on the caller's rayon pool, its loop by rows (the same numbers).
+    pool: Option<rayon::ThreadPool>,
     /// Slot vectors kept for the next prediction ([`SpareSlots`]).
     spare_slots: SpareSlots,
 }
@@ -553,10 +557,8 @@ impl CpuBackend {
         let first_eps = vec![0f32; max_rows * 2 * plan.waypoints];
         let scratch = [vec![0f32; len], vec![0f32; step_len]];
         let team_shares = team::shares_of(plan);
-        // Without its two workers (the threads could not be started) the loop runs by rows:
-        // the same numbers.
-        let team = (threads >= 2 && options.team_rows(max_rows) > 0)
-            .then(|| rayon::ThreadPoolBuilder::new().num_threads(2).thread_name(|i| format!("topodiffuser-team-{i}")).build().ok())
+        let pool = (threads >= 2)
+            .then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("topodiffuser-cpu-{i}")).build().ok())
             .flatten();
         CpuBackend {
             bufs,
@@ -577,7 +579,7 @@ impl CpuBackend {
             row_lens,
             max_rows,
             threads,
-            team,
+            pool,
             spare_slots: SpareSlots::default(),
         }
     }
@@ -617,6 +619,34 @@ impl Backend for CpuBackend {
     }
 
     fn predict(&mut self, plan: &Plan, bev: &[f32], req: &Request, out: &mut RawPrediction) -> Result<()> {
+        // On this executor's own workers. Where the encoder ran on the caller's pool and the team on
+        // two workers of its own, asleep since the last prediction, waking them cost ≈ 0.25 ms, and
+        // in about a third of the predictions the kernel woke both on one core, whose other was
+        // still busy with the caller's pool spinning down after the encoder: the members then
+        // took turns, asleep at nearly every meeting, until three such steps handed the loop to
+        // the row split (docs/PERFORMANCE.md, session 17: K = 1, 10 steps, 1.5–2.5 ms → 6–15 ms).
+        match self.pool.take() {
+            Some(pool) => {
+                let result = pool.install(|| self.predict_here(plan, bev, req, out, Some(&pool)));
+                self.pool = Some(pool);
+                result
+            }
+            None => self.predict_here(plan, bev, req, out, None),
+        }
+    }
+}
+
+impl CpuBackend {
+    /// [`Backend::predict`] on the current rayon pool: `pool` (this executor's own, which the
+    /// caller installed) for a denoising team, none for the row split only.
+    fn predict_here(
+        &mut self,
+        plan: &Plan,
+        bev: &[f32],
+        req: &Request,
+        out: &mut RawPrediction,
+        pool: Option<&rayon::ThreadPool>,
+    ) -> Result<()> {
         let rows = req.samples;
         if rows > self.max_rows {
             return Err(Error::arg("samples", format!("this predictor was built for at most {} samples, got {rows}", self.max_rows)));
@@ -647,7 +677,7 @@ impl Backend for CpuBackend {
                 first_eps: &mut self.first_eps[..rows * per],
                 spare,
             };
-            let as_team = self.team.as_ref().filter(|_| rows <= self.options.team_rows(self.max_rows));
+            let as_team = pool.filter(|_| rows <= self.options.team_rows(self.max_rows));
             let done = match as_team {
                 Some(pool) => team::denoise(pool, &sh, &self.team_shares, self.handover, &mut work, ctx, req.coefs),
                 None => 0,

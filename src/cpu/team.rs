@@ -3,8 +3,9 @@
 //! in full). The U-Net's 128- and 256-channel convolutions split their output channels between
 //! the members ([`shares_of`]), who meet at a [`Barrier`] around them (spinning, then asleep); every
 //! other op runs on each member's own rows, as the row split runs it. The members run on two
-//! workers of the executor's own ([`super::CpuBackend`]'s `team` pool), started at load and idle
-//! between predictions. Up to [`team_max_rows`] rows the executor denoises this way unless
+//! workers of the executor's own pool ([`super::CpuBackend`]'s `pool`), which runs the whole
+//! prediction: the members start on workers that have just run the encoder, each on its own
+//! core. Up to [`team_max_rows`] rows the executor denoises this way unless
 //! [`super::CpuOptions::denoise_split`] pins it.
 
 use std::ops::Range;
@@ -19,9 +20,10 @@ use crate::ops::conv1d::{self, Seq};
 use crate::ops::skinny_gemm::Precision;
 use crate::plan::{Conv1d, ConvTranspose1d, Extent, Op, Plan};
 
-/// The denoising steps (`coefs`) of `ctx.rows` rows as a team on `pool`'s two workers, each op
-/// shared as `shares` says, until `handover` gives the rest to the row split: returns the steps
-/// it ran. Member 0 takes the first ⌈K/2⌉ rows of the ops shared by rows.
+/// The denoising steps (`coefs`) of `ctx.rows` rows as a team on two of `pool`'s workers (the
+/// executor's own pool, which the caller runs on), each op shared as `shares` says, until
+/// `handover` gives the rest to the row split: returns the steps it ran. Member 0 takes the
+/// first ⌈K/2⌉ rows of the ops shared by rows.
 pub(super) fn denoise(
     pool: &rayon::ThreadPool,
     sh: &Shared,
@@ -50,7 +52,7 @@ pub(super) fn denoise(
     let barrier = Barrier::new();
     let ctx_a = Ctx { rows: rows_a, ..ctx };
     let ctx_b = Ctx { rows: rows - rows_a, row0: rows_a, ..ctx };
-    // The members run on the team's own two workers, which run nothing else: on a shared pool,
+    // The members run on the executor's own workers, which run nothing else: on a shared pool,
     // member 1 might wait for a busy worker while member 0 waits at the barrier. For the same
     // reason no step op may use rayon (they run with `threads = 1`): a member waiting inside a
     // rayon call could run member 1's job on its own stack.
