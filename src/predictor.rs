@@ -332,7 +332,7 @@ impl Predictor {
     /// grown to the largest K asked for, and while the step count stays the one asked for last
     /// (a new one recomputes the schedule's coefficients), a prediction allocates nothing in this
     /// crate, only in the `gemm` crate (its packing buffers, on each call) and in rayon (a
-    /// job-queue block per 63 jobs); `tests/predictor_embedding.rs` counts them. The MTP
+    /// job-queue block per 63 predictions); `tests/predictor_embedding.rs` counts them. The MTP
     /// baseline allocates its ranking. On an error `out` is unspecified.
     pub fn predict_into(&mut self, bev: &[f32], opts: &PredictOptions, out: &mut Prediction) -> Result<()> {
         let (h, w) = (self.config.bev.height, self.config.bev.width);

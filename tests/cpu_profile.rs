@@ -55,6 +55,13 @@ fn report(title: &str, rows: usize, mut times: Vec<(f64, u64, String)>) {
 #[test]
 #[ignore = "profiling run; see the module docs"]
 fn per_op_cpu_times() {
+    // On a pool of its own, as the executor runs a prediction: each op's parallel work is then
+    // a job of that pool's, not one sent into the global pool from this thread.
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(rayon::current_num_threads()).build().expect("the profile's pool");
+    pool.install(profile);
+}
+
+fn profile() {
     let preset = std::env::var("PRESET").unwrap_or_else(|_| "paper".into());
     let rows: usize = std::env::var("ROWS").ok().and_then(|s| s.parse().ok()).unwrap_or(5);
     let plan: Plan = model::build(&ModelConfig::preset(&preset).unwrap(), &WeightSource::init(0)).unwrap();

@@ -3,12 +3,12 @@
 //! rasteriser's scratch and its [`Prediction`] (`rasterize_checked_into`, `predict_into`)
 //! allocates nothing of its own, frame after frame.
 //!
-//! The allocations are counted by this binary's global allocator, on every thread (the rayon
-//! workers and the denoising team's included), and each is put down to the code that asked for
+//! The allocations are counted by this binary's global allocator, on every thread (the
+//! executor's own rayon workers included), and each is put down to the code that asked for
 //! it: the innermost frame of its backtrace outside the allocator. Dependencies allocate on
 //! their own: on the CPU, the `gemm` crate (its packing buffers and bookkeeping on every call, 5
-//! calls a prediction) and rayon (a block of its job queue per 63 jobs sent into its pool from
-//! outside); on the GPU, wgpu (command encoders, passes, tracking: about 550 a prediction).
+//! calls a prediction) and rayon (a block of its job queue per 63 jobs sent into a pool from
+//! outside it: one a prediction); on the GPU, wgpu (command encoders, passes, tracking: about 550 a prediction).
 //! The tests run one at a time (`SERIAL`, held from before the predictor is built), so no other
 //! test allocates while one counts; the test harness's own allocations are told apart.
 

@@ -1,8 +1,9 @@
 //! The CPU executor: runs a [`Plan`] over an arena allocated once, for up to `max_rows` rows.
 //!
-//! Threads: the encoder's ops split their own work (output pixels) over the rayon pool the
-//! prediction is called from (the global one, unless inside another; its thread count at load
-//! is the executor's). The denoising loop runs on two threads (given two), split once per
+//! Threads: a prediction runs whole on the executor's own rayon pool, as many workers as the
+//! pool current at load had (the global one, unless inside another), started at load. The
+//! encoder's ops split their own work (output pixels) over those workers. The denoising loop
+//! runs on two threads (given two), split once per
 //! prediction instead: its ops are row-independent (every denoiser row is its own sample), so
 //! each of two pool threads runs all N steps on its half of the K rows, with no
 //! synchronisation inside the loop. Per-op splitting through rayon was tried first and lost: the
@@ -36,6 +37,7 @@ mod team;
 
 pub use team::team_max_rows;
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use crate::backend::{refill, Backend, RawPrediction, Request, StageTimes};
@@ -279,10 +281,13 @@ pub struct CpuBackend {
     threads: usize,
     /// This executor's own `threads` workers (two or more threads), started at load and idle
     /// between predictions; a prediction runs on them whole, from the encoder to the final ops,
-    /// so that a denoising team ([`team`]) starts on two workers that are awake, each on its own
-    /// core. `None` with one thread, or if the workers could not be started: the prediction
-    /// then runs on the caller's rayon pool, its loop by rows (the same numbers).
-    pool: Option<rayon::ThreadPool>,
+    /// so that a denoising team ([`team`]) starts on two workers that are awake (usually on
+    /// cores of their own). Private to this executor, which runs one prediction at a time
+    /// (`&mut self`): the team needs its second member's worker free, and a pool shared with
+    /// another executor could hold it. `None` with one thread, or if the workers could not be
+    /// started: the prediction then runs on the caller's rayon pool, its loop by rows (the same
+    /// numbers). An `Arc` so that a prediction holds it without borrowing `self`.
+    pool: Option<Arc<rayon::ThreadPool>>,
     /// Slot vectors kept for the next prediction ([`SpareSlots`]).
     spare_slots: SpareSlots,
 }
@@ -558,7 +563,14 @@ impl CpuBackend {
         let scratch = [vec![0f32; len], vec![0f32; step_len]];
         let team_shares = team::shares_of(plan);
         let pool = (threads >= 2)
-            .then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("topodiffuser-cpu-{i}")).build().ok())
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("topodiffuser-cpu-{i}"))
+                    .build()
+                    .ok()
+                    .map(Arc::new)
+            })
             .flatten();
         CpuBackend {
             bufs,
@@ -621,16 +633,13 @@ impl Backend for CpuBackend {
     fn predict(&mut self, plan: &Plan, bev: &[f32], req: &Request, out: &mut RawPrediction) -> Result<()> {
         // On this executor's own workers. Where the encoder ran on the caller's pool and the team on
         // two workers of its own, asleep since the last prediction, waking them cost ≈ 0.25 ms, and
-        // in about a third of the predictions the kernel woke both on one core, whose other was
-        // still busy with the caller's pool spinning down after the encoder: the members then
+        // in about a third of the predictions both members started on one core while the other
+        // still ran one of the caller's workers spinning down after the encoder: the members then
         // took turns, asleep at nearly every meeting, until three such steps handed the loop to
-        // the row split (docs/PERFORMANCE.md, session 17: K = 1, 10 steps, 1.5–2.5 ms → 6–15 ms).
-        match self.pool.take() {
-            Some(pool) => {
-                let result = pool.install(|| self.predict_here(plan, bev, req, out, Some(&pool)));
-                self.pool = Some(pool);
-                result
-            }
+        // the row split (docs/PERFORMANCE.md, session 17: paper, K = 1, 10 steps, 1.85–7.30 →
+        // 1.43–2.17 ms of denoising).
+        match self.pool.clone() {
+            Some(pool) => pool.install(|| self.predict_here(plan, bev, req, out, Some(&pool))),
             None => self.predict_here(plan, bev, req, out, None),
         }
     }
@@ -677,7 +686,7 @@ impl CpuBackend {
                 first_eps: &mut self.first_eps[..rows * per],
                 spare,
             };
-            let as_team = pool.filter(|_| rows <= self.options.team_rows(self.max_rows));
+            let as_team = pool.filter(|_| rows > 0 && rows <= self.options.team_rows(self.max_rows));
             let done = match as_team {
                 Some(pool) => team::denoise(pool, &sh, &self.team_shares, self.handover, &mut work, ctx, req.coefs),
                 None => 0,

@@ -4,8 +4,8 @@
 //! the members ([`shares_of`]), who meet at a [`Barrier`] around them (spinning, then asleep); every
 //! other op runs on each member's own rows, as the row split runs it. The members run on two
 //! workers of the executor's own pool ([`super::CpuBackend`]'s `pool`), which runs the whole
-//! prediction: the members start on workers that have just run the encoder, each on its own
-//! core. Up to [`team_max_rows`] rows the executor denoises this way unless
+//! prediction: the members start on workers that have just run the encoder (usually on cores of
+//! their own). Up to [`team_max_rows`] rows the executor denoises this way unless
 //! [`super::CpuOptions::denoise_split`] pins it.
 
 use std::ops::Range;
@@ -52,8 +52,10 @@ pub(super) fn denoise(
     let barrier = Barrier::new();
     let ctx_a = Ctx { rows: rows_a, ..ctx };
     let ctx_b = Ctx { rows: rows - rows_a, row0: rows_a, ..ctx };
-    // The members run on the executor's own workers, which run nothing else: on a shared pool,
-    // member 1 might wait for a busy worker while member 0 waits at the barrier. For the same
+    // The members run on the executor's own workers, which run nothing else (the pool is the
+    // executor's alone, and it runs one prediction at a time): member 1's job waits in member
+    // 0's worker's queue until another worker takes it, and on a pool shared with another
+    // executor every other worker could be a member 0 waiting at its barrier. For the same
     // reason no step op may use rayon (they run with `threads = 1`): a member waiting inside a
     // rayon call could run member 1's job on its own stack.
     let barrier = &barrier;
