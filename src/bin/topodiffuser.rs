@@ -696,7 +696,7 @@ fn bench(a: BenchArgs) -> Result<()> {
     }
     // The peak before the first configuration, as the table's header says (measured after the
     // last one, one reading came out at half of the same hour's others).
-    let peak = a.markdown.as_ref().map(|_| topodiffuser::bench::fma_peak_gflops());
+    let peak = a.markdown.as_ref().and_then(|_| topodiffuser::bench::fma_peak_gflops());
     let rows = topodiffuser::bench::run(&opts)?;
     let table = topodiffuser::bench::markdown(&rows);
     say!("{table}");
@@ -745,7 +745,7 @@ fn bench(a: BenchArgs) -> Result<()> {
             } else {
                 "**Real GPU: not measured on a real GPU.** `gpu` rows, if any, ran on the software adapter named in the row."
             },
-            peak = peak.flatten().map_or("not measured (no AVX-512F)".to_string(), |g| format!(
+            peak = peak.map_or("not measured (no AVX-512F)".to_string(), |g| format!(
                 "**{g:.0} GFLOP/s** measured before the first configuration"
             )),
             trials = topodiffuser::bench::PEAK_TRIALS,

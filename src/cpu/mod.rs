@@ -639,23 +639,16 @@ impl Backend for CpuBackend {
         // the row split (docs/PERFORMANCE.md, session 17: paper, K = 1, 10 steps, 1.85–7.30 →
         // 1.43–2.17 ms of denoising).
         match self.pool.clone() {
-            Some(pool) => pool.install(|| self.predict_here(plan, bev, req, out, Some(&pool))),
-            None => self.predict_here(plan, bev, req, out, None),
+            Some(pool) => pool.install(|| self.predict_here(plan, bev, req, out)),
+            None => self.predict_here(plan, bev, req, out),
         }
     }
 }
 
 impl CpuBackend {
-    /// [`Backend::predict`] on the current rayon pool: `pool` (this executor's own, which the
-    /// caller installed) for a denoising team, none for the row split only.
-    fn predict_here(
-        &mut self,
-        plan: &Plan,
-        bev: &[f32],
-        req: &Request,
-        out: &mut RawPrediction,
-        pool: Option<&rayon::ThreadPool>,
-    ) -> Result<()> {
+    /// [`Backend::predict`] on the current rayon pool: this executor's own, which the caller
+    /// installed, where it has one (and then a denoising team may run on it).
+    fn predict_here(&mut self, plan: &Plan, bev: &[f32], req: &Request, out: &mut RawPrediction) -> Result<()> {
         let rows = req.samples;
         if rows > self.max_rows {
             return Err(Error::arg("samples", format!("this predictor was built for at most {} samples, got {rows}", self.max_rows)));
@@ -686,7 +679,7 @@ impl CpuBackend {
                 first_eps: &mut self.first_eps[..rows * per],
                 spare,
             };
-            let as_team = pool.filter(|_| rows > 0 && rows <= self.options.team_rows(self.max_rows));
+            let as_team = self.pool.as_deref().filter(|_| rows > 0 && rows <= self.options.team_rows(self.max_rows));
             let done = match as_team {
                 Some(pool) => team::denoise(pool, &sh, &self.team_shares, self.handover, &mut work, ctx, req.coefs),
                 None => 0,
